@@ -1,0 +1,12 @@
+//! The thin HTTP layer: one file per resource (extract → call the core → map the result).
+//! Every error leaves through [`error::ApiError`], so the body is always
+//! `{"error": {"code", "message", "field"?}}`.
+
+pub mod certificates;
+pub mod error;
+pub mod extract;
+pub mod ops;
+pub mod sessions;
+
+pub use error::ApiError;
+pub use extract::Json;

@@ -1,0 +1,61 @@
+//! The offline certificate engine (SPEC §2, paper §3–4, App. C and F): exact solves along a path
+//! of tabular MDPs, exact derivatives, PL/Curv/Φ, the path-integral bounds, tubes, gap-safe
+//! regions and the multi-parameter ellipsoid. Nothing here knows about HTTP.
+//!
+//! CONTRACT (skeleton): `input`, `output`, `error` types and the entry points below are fixed;
+//! the engine owner implements them and may add fields and modules, but renames none.
+
+pub mod error;
+pub mod input;
+pub mod jobs;
+pub mod output;
+
+pub use error::{CertifyError, Result};
+pub use input::{
+    CertifyOptions, DirectionInput, Interpolation, KnotInput, Metric, PathInput, PathSpec,
+    TransitionsInput,
+};
+pub use output::Certificate;
+
+/// Engine version recorded in every certificate.
+pub const ENGINE_VERSION: &str = concat!("htsched-certify/", env!("CARGO_PKG_VERSION"));
+
+/// Reports progress in [0, 1] while a certificate is computed. Called from the worker thread.
+pub trait Progress: Send + Sync {
+    fn report(&self, fraction: f64);
+}
+
+/// Ignore progress.
+pub struct NoProgress;
+impl Progress for NoProgress {
+    fn report(&self, _fraction: f64) {}
+}
+
+/// Validate the input (naming the failing τ, state, action and field) and compute the whole
+/// certificate. CPU-bound: call from a blocking thread, never from the async runtime.
+pub fn certify(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
+    let _ = (input, progress);
+    todo!("certify engine")
+}
+
+/// Validate only (cheap): used by the API to answer 400/422 before queueing a job.
+pub fn validate(input: &PathInput) -> Result<()> {
+    let _ = input;
+    todo!("certify engine")
+}
+
+/// Regimes of the paper's ring example (App. F).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RingRegime {
+    Length,
+    Curvature,
+    Kink,
+}
+
+/// The paper's ring path (App. F, SPEC §2.5): `n` states on a ring, actions L/N/R, ε-uniform
+/// mixing, a smooth von Mises reward bump whose continuous centre moves with τ; `k` knots.
+pub fn ring_example(regime: RingRegime, n: usize, k: usize) -> Result<PathInput> {
+    let _ = (regime, n, k);
+    todo!("certify engine")
+}

@@ -1,0 +1,24 @@
+//! The online scheduler core (SPEC §1, paper §5): sessions, replay windows, drift proxies at
+//! ticks, EMA smoothing with hysteresis, and the hyperparameter schedule.
+//!
+//! Nothing here knows about HTTP. Session state is plain serde data. Invariants:
+//! - a batch is validated whole before anything is applied (a refused batch changes nothing);
+//! - proxies are evaluated only at ticks (steps that are multiples of `h`) and depend only on the
+//!   transitions with step ≤ tick, never on how the stream was cut into batches.
+
+pub mod config;
+pub mod error;
+pub mod schedule;
+pub mod session;
+pub mod store;
+
+pub use config::{SessionConfig, SessionConfigInput};
+pub use error::{OnlineError, Result};
+pub use schedule::{
+    HistoryEntry, Multipliers, ProxyReport, RawProxies, Regime, Schedule, SmoothedProxies,
+};
+pub use session::{
+    IngestOutcome, QSnapshot, Session, SessionDetail, SessionSummary, SnapshotOutcome,
+    TransitionBatch,
+};
+pub use store::{CreateSession, SessionHandle, SessionStore, StoreLimits};

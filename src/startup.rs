@@ -1,0 +1,197 @@
+//! Wiring: shared state, the router with its layers, and the server's life cycle.
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::middleware::{self, Next};
+use axum::response::Response;
+use axum::routing::get;
+use axum::Router;
+use tokio::net::TcpListener;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::trace::TraceLayer;
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+
+use crate::api;
+use crate::certify::jobs::JobQueue;
+use crate::config::Config;
+use crate::metrics::Metrics;
+use crate::online::{SessionStore, StoreLimits};
+
+/// Everything a handler may need. Cheap to clone.
+#[derive(Clone)]
+pub struct AppState {
+    pub config: Arc<Config>,
+    pub sessions: Arc<SessionStore>,
+    pub metrics: Arc<Metrics>,
+    pub certificates: Arc<JobQueue>,
+}
+
+impl AppState {
+    pub fn new(config: Config) -> AppState {
+        let sessions = SessionStore::new(StoreLimits {
+            max_sessions: config.limits.max_sessions,
+            max_session_bytes: config.limits.max_session_bytes,
+        });
+        let certificates = JobQueue::new(config.certify.workers, config.certify.queue_capacity);
+        AppState {
+            metrics: Arc::new(Metrics::new(config.metrics.per_session)),
+            sessions: Arc::new(sessions),
+            certificates: Arc::new(certificates),
+            config: Arc::new(config),
+        }
+    }
+}
+
+#[derive(OpenApi)]
+#[openapi(info(
+    title = "htsched",
+    description = "Drift-aware hyperparameter schedules for RL trainers, and geometry certificates for paths of tabular MDPs."
+))]
+struct ApiDoc;
+
+/// The full router: every resource, the OpenAPI document generated from the same routes, and
+/// the middleware stack.
+pub fn router(state: AppState) -> Router {
+    let (routes, openapi) = OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .merge(api::ops::router())
+        .merge(api::sessions::router())
+        .merge(api::certificates::router())
+        .split_for_parts();
+    let openapi = Arc::new(openapi);
+    let body_limit = state.config.limits.max_body_bytes;
+    routes
+        .route(
+            "/v1/openapi.json",
+            get(move || {
+                let openapi = openapi.clone();
+                async move { axum::Json(openapi.as_ref().clone()) }
+            }),
+        )
+        .layer(middleware::from_fn_with_state(
+            state.metrics.clone(),
+            track_http,
+        ))
+        // Outermost first: a request id is assigned before the trace span opens, so every log
+        // line of a request carries it; it is copied back onto the response; panics become 500s.
+        .layer((
+            SetRequestIdLayer::x_request_id(MakeRequestUuid),
+            TraceLayer::new_for_http().make_span_with(|request: &Request| {
+                let route = request
+                    .extensions()
+                    .get::<MatchedPath>()
+                    .map(MatchedPath::as_str)
+                    .unwrap_or("unmatched");
+                let request_id = request
+                    .headers()
+                    .get("x-request-id")
+                    .and_then(|v| v.to_str().ok())
+                    .unwrap_or("-");
+                tracing::info_span!("http", method = %request.method(), route, request_id)
+            }),
+            PropagateRequestIdLayer::x_request_id(),
+            CatchPanicLayer::new(),
+            DefaultBodyLimit::max(body_limit),
+        ))
+        .with_state(state)
+}
+
+/// Count and time every request under its route template.
+async fn track_http(State(metrics): State<Arc<Metrics>>, request: Request, next: Next) -> Response {
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_owned())
+        .unwrap_or_else(|| "unmatched".to_owned());
+    let method = request.method().as_str().to_owned();
+    let started = Instant::now();
+    let response = next.run(request).await;
+    metrics
+        .http_requests_total
+        .with_label_values(&[&route, &method, response.status().as_str()])
+        .inc();
+    metrics
+        .http_request_duration_seconds
+        .with_label_values(&[&route])
+        .observe(started.elapsed().as_secs_f64());
+    response
+}
+
+/// A bound, not yet running server.
+pub struct Application {
+    listener: TcpListener,
+    router: Router,
+    state: AppState,
+}
+
+impl Application {
+    /// Bind the configured address (port 0 picks a free one) and build the router.
+    pub async fn build(config: Config) -> std::io::Result<Application> {
+        let listener = TcpListener::bind(&config.server.bind).await?;
+        let state = AppState::new(config);
+        Ok(Application {
+            listener,
+            router: router(state.clone()),
+            state,
+        })
+    }
+
+    pub fn local_addr(&self) -> SocketAddr {
+        self.listener
+            .local_addr()
+            .expect("a bound listener has an address")
+    }
+
+    pub fn port(&self) -> u16 {
+        self.local_addr().port()
+    }
+
+    pub fn state(&self) -> &AppState {
+        &self.state
+    }
+
+    /// Serve until SIGINT or SIGTERM, then finish in-flight requests.
+    pub async fn run_until_stopped(self) -> std::io::Result<()> {
+        self.run_until(shutdown_signal()).await
+    }
+
+    /// Serve until `signal` resolves, then finish in-flight requests.
+    pub async fn run_until(
+        self,
+        signal: impl Future<Output = ()> + Send + 'static,
+    ) -> std::io::Result<()> {
+        tracing::info!(addr = %self.local_addr(), "htsched listening");
+        axum::serve(self.listener, self.router)
+            .with_graceful_shutdown(signal)
+            .await
+    }
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {},
+        () = terminate => {},
+    }
+    tracing::info!("shutdown signal received; draining in-flight requests");
+    // Long-lived streams are told to end by the server; give them a moment.
+    tokio::time::sleep(Duration::from_millis(10)).await;
+}
