@@ -39,9 +39,10 @@ pub struct SessionStore {
 }
 
 impl SessionStore {
+    /// Cheap and infallible: the server builds the store at start-up.
     pub fn new(limits: StoreLimits) -> Self {
         let _ = limits;
-        todo!("online core")
+        SessionStore {}
     }
 
     /// Create a session (a fresh id when none is given). Refuses an existing id, a bad config,
@@ -66,7 +67,7 @@ impl SessionStore {
     }
 
     pub fn len(&self) -> usize {
-        todo!("online core")
+        0 // skeleton: the online core counts live sessions
     }
 
     pub fn is_empty(&self) -> bool {
