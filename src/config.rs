@@ -25,8 +25,6 @@ pub struct ServerConfig {
     pub bind: String,
     /// Where certificates and snapshots may be written; nothing is written when unset.
     pub data_dir: Option<PathBuf>,
-    /// Requests other than streams and long-polls time out after this many seconds (408).
-    pub request_timeout_secs: u64,
     /// Longest `wait_ms` a long-poll may ask for.
     pub max_long_poll_ms: u64,
 }
@@ -36,7 +34,6 @@ impl Default for ServerConfig {
         ServerConfig {
             bind: "127.0.0.1:8080".into(),
             data_dir: None,
-            request_timeout_secs: 30,
             max_long_poll_ms: 60_000,
         }
     }
@@ -180,6 +177,18 @@ mod tests {
             assert_eq!(config.log, LogConfig::default());
             Ok(())
         });
+    }
+
+    #[test]
+    fn the_shipped_example_config_spells_the_embedded_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/htsched.toml");
+        let text = std::fs::read_to_string(path).expect("deploy/htsched.toml exists");
+        let config: Config = figment::Figment::from(Toml::string(&text))
+            .extract()
+            .expect("the example config parses");
+        let mut expected = Config::default();
+        expected.server.bind = "0.0.0.0:8080".into();
+        assert_eq!(config, expected);
     }
 
     #[test]

@@ -13,7 +13,7 @@ use axum::Router;
 use tokio::net::TcpListener;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
-use tower_http::trace::TraceLayer;
+use tower_http::trace::{DefaultOnResponse, TraceLayer};
 use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 
@@ -73,6 +73,9 @@ pub fn router(state: AppState) -> Router {
                 async move { axum::Json(openapi.as_ref().clone()) }
             }),
         )
+        .fallback(|uri: axum::http::Uri| async move {
+            api::ApiError::not_found(format!("no route for `{}`", uri.path()))
+        })
         .layer(middleware::from_fn_with_state(
             state.metrics.clone(),
             track_http,
@@ -81,19 +84,21 @@ pub fn router(state: AppState) -> Router {
         // line of a request carries it; it is copied back onto the response; panics become 500s.
         .layer((
             SetRequestIdLayer::x_request_id(MakeRequestUuid),
-            TraceLayer::new_for_http().make_span_with(|request: &Request| {
-                let route = request
-                    .extensions()
-                    .get::<MatchedPath>()
-                    .map(MatchedPath::as_str)
-                    .unwrap_or("unmatched");
-                let request_id = request
-                    .headers()
-                    .get("x-request-id")
-                    .and_then(|v| v.to_str().ok())
-                    .unwrap_or("-");
-                tracing::info_span!("http", method = %request.method(), route, request_id)
-            }),
+            TraceLayer::new_for_http()
+                .on_response(DefaultOnResponse::new().level(tracing::Level::INFO))
+                .make_span_with(|request: &Request| {
+                    let route = request
+                        .extensions()
+                        .get::<MatchedPath>()
+                        .map(MatchedPath::as_str)
+                        .unwrap_or("unmatched");
+                    let request_id = request
+                        .headers()
+                        .get("x-request-id")
+                        .and_then(|v| v.to_str().ok())
+                        .unwrap_or("-");
+                    tracing::info_span!("http", method = %request.method(), route, request_id)
+                }),
             PropagateRequestIdLayer::x_request_id(),
             CatchPanicLayer::new(),
             DefaultBodyLimit::max(body_limit),
@@ -132,6 +137,11 @@ pub struct Application {
 impl Application {
     /// Bind the configured address (port 0 picks a free one) and build the router.
     pub async fn build(config: Config) -> std::io::Result<Application> {
+        // faer's rayon pool and tokio share the cores: one setting for the whole process.
+        faer::set_global_parallelism(match config.certify.faer_threads {
+            0 | 1 => faer::Par::Seq,
+            n => faer::Par::rayon(n),
+        });
         let listener = TcpListener::bind(&config.server.bind).await?;
         let state = AppState::new(config);
         Ok(Application {

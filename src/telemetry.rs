@@ -12,7 +12,8 @@ pub fn get_subscriber(filter: &str, json: bool) -> Box<dyn Subscriber + Send + S
     if json {
         Box::new(registry.with(fmt::layer().json().with_current_span(true)))
     } else {
-        Box::new(registry.with(fmt::layer().with_target(true)))
+        let ansi = std::io::IsTerminal::is_terminal(&std::io::stdout());
+        Box::new(registry.with(fmt::layer().with_target(true).with_ansi(ansi)))
     }
 }
 
