@@ -142,6 +142,9 @@ impl Application {
             0 | 1 => faer::Par::Seq,
             n => faer::Par::rayon(n),
         });
+        if let Some(dir) = &config.server.data_dir {
+            std::fs::create_dir_all(dir)?;
+        }
         let listener = TcpListener::bind(&config.server.bind).await?;
         let state = AppState::new(config);
         Ok(Application {
