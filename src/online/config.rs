@@ -1,38 +1,701 @@
 //! Session configuration (SPEC §1.1): the optional input a trainer sends, the preset that fills
 //! it, and the resolved, validated config a session runs with.
 //!
-//! CONTRACT (skeleton): the online-core owner completes every field of SPEC §1.1 here.
+//! Resolution order: built-in defaults (the paper's choices) → the preset (`paper` changes
+//! nothing, `robust` switches the five estimator choices) → every field given explicitly.
+//! Validation names the offending field. Invariants a resolved config guarantees, relied on by
+//! the rest of the core: `w2` is a positive multiple of `h`, every rate, sensitivity and cap is
+//! finite and non-negative, `delta > 0` and `clip_max > 0` (so every schedule field is finite and
+//! bounded whatever the stream), and the windows fit the documented size caps.
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
-/// What a trainer sends at session creation: every field optional (SPEC §1.1).
-#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct SessionConfigInput {
-    pub w1: Option<u64>,
-    pub w2: Option<u64>,
-    pub h: Option<u64>,
-    // … every other field of SPEC §1.1, all `Option`.
+use crate::online::error::{OnlineError, Result};
+
+/// Largest `w1` accepted: keeps step arithmetic and the window caps far from overflow.
+pub const MAX_W1: u64 = 100_000_000;
+/// Largest feature dimension (sent φ, state, action, or random-feature output).
+pub const MAX_DIM: usize = 65_536;
+
+/// Which choices the unspecified fields take (SPEC §1.1 `preset`).
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// Every choice as the paper writes it.
+    #[default]
+    Paper,
+    /// Debiased per-key drifts, visit-weighted mean over keys, quantile gap, relative kink
+    /// threshold and warm-up normalisation: a drift *signal* that reads ≈ 0 when stationary.
+    Robust,
 }
 
-/// The resolved config: defaults and preset applied, validated.
-#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
-pub struct SessionConfig {
-    pub w1: u64,
-    pub w2: u64,
-    pub h: u64,
-    // … every field of SPEC §1.1, resolved.
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum HysteresisReference {
+    /// Compare with the smoothed proxies at the last applied update: a true dead band.
+    #[default]
+    LastApplied,
+    /// Compare with the previous tick (the paper's literal variant): a slow creep never fires.
+    PreviousTick,
+}
+
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Normalize {
+    #[default]
+    None,
+    Zscore,
+    Scale,
+    Warmup,
+}
+
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DriftEstimator {
+    #[default]
+    Plain,
+    Debiased,
+}
+
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum KeyAggregate {
+    #[default]
+    Max,
+    Mean,
+    Quantile,
+}
+
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum GapAggregate {
+    #[default]
+    Min,
+    Quantile,
+}
+
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum GapScale {
+    #[default]
+    Absolute,
+    Relative,
+}
+
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum EtaDirection {
+    #[default]
+    Down,
+    Up,
+}
+
+/// Tabular features: integer ids. Optional bounds tighten validation (ids must be below them);
+/// without them ids must be below 2^32.
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TabularFeatures {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_states: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_actions: Option<u64>,
+}
+
+/// How a vector session turns a `state` vector (and an action vector) into a discrete key.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Keying {
+    /// `{"grid": cell_width}`: the key is the cell ⌊x / cell_width⌋ of the vector.
+    Grid(f64),
+    /// `{"simhash": bits}`: the sign pattern of `bits` seeded Gaussian projections.
+    Simhash(u32),
+}
+
+/// An optional fixed map applied to every sent next-state vector.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum PhiMap {
+    /// `{"random_features": m}`: φ = tanh(W x + b), W (m × dim) and b seeded from `seed`.
+    RandomFeatures(usize),
+}
+
+/// Vector features (SPEC §1.2). `dim` is the length of each sent `phi_next` row.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct VectorFeatures {
+    pub dim: usize,
+    /// Without keying the batch must carry an explicit `key` column.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keying: Option<Keying>,
+    /// Length of each `state` row; defaults to `dim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_dim: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phi_map: Option<PhiMap>,
+    /// Continuous actions: each `a` entry is a vector of this length, keyed by the same
+    /// quantiser as the state. Without it actions are non-negative integers.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_dim: Option<usize>,
+}
+
+impl VectorFeatures {
+    /// The dimension of φ after the optional map: the length of the stored feature rows.
+    pub fn phi_dim(&self) -> usize {
+        match self.phi_map {
+            Some(PhiMap::RandomFeatures(m)) => m,
+            None => self.dim,
+        }
+    }
+
+    pub fn state_dim(&self) -> usize {
+        self.state_dim.unwrap_or(self.dim)
+    }
+}
+
+/// `features` (SPEC §1.2). On the wire: `"tabular"`, `{"tabular": {"n_states", "n_actions"}}`
+/// or `{"vector": {"dim", "keying"?, "state_dim"?, "phi_map"?, "action_dim"?}}`.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq, ToSchema)]
+#[serde(rename_all = "snake_case", try_from = "FeaturesRepr")]
+pub enum Features {
+    Tabular(TabularFeatures),
+    Vector(VectorFeatures),
+}
+
+impl Default for Features {
+    fn default() -> Self {
+        Features::Tabular(TabularFeatures::default())
+    }
+}
+
+/// The accepted spellings of `features`: the bare name `"tabular"` or the tagged object.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum FeaturesRepr {
+    Name(String),
+    Tagged(FeaturesTagged),
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+enum FeaturesTagged {
+    Tabular(TabularFeatures),
+    Vector(VectorFeatures),
+}
+
+impl TryFrom<FeaturesRepr> for Features {
+    type Error = String;
+    fn try_from(repr: FeaturesRepr) -> std::result::Result<Self, String> {
+        match repr {
+            FeaturesRepr::Name(name) if name == "tabular" => Ok(Features::default()),
+            FeaturesRepr::Name(name) => Err(format!(
+                "unknown features `{name}`: expected \"tabular\", {{\"tabular\": {{..}}}} or {{\"vector\": {{\"dim\": m, ..}}}}"
+            )),
+            FeaturesRepr::Tagged(FeaturesTagged::Tabular(t)) => Ok(Features::Tabular(t)),
+            FeaturesRepr::Tagged(FeaturesTagged::Vector(v)) => Ok(Features::Vector(v)),
+        }
+    }
+}
+
+macro_rules! config_fields {
+    ($( $(#[$doc:meta])* $name:ident : $ty:ty = $default:expr ),* $(,)?) => {
+        /// What a trainer sends at session creation: every field optional (SPEC §1.1).
+        #[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq, ToSchema)]
+        #[serde(deny_unknown_fields)]
+        pub struct SessionConfigInput {
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub preset: Option<Preset>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub features: Option<Features>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub drift_estimator: Option<DriftEstimator>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub key_aggregate: Option<KeyAggregate>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub gap_aggregate: Option<GapAggregate>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub gap_scale: Option<GapScale>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub normalize: Option<Normalize>,
+            $( $(#[$doc])* #[serde(default, skip_serializing_if = "Option::is_none")] pub $name: Option<$ty>, )*
+        }
+
+        /// The resolved config: defaults and preset applied, validated.
+        #[derive(Clone, Debug, Deserialize, Serialize, PartialEq, ToSchema)]
+        #[serde(deny_unknown_fields)]
+        pub struct SessionConfig {
+            pub preset: Preset,
+            pub features: Features,
+            pub drift_estimator: DriftEstimator,
+            pub key_aggregate: KeyAggregate,
+            pub gap_aggregate: GapAggregate,
+            pub gap_scale: GapScale,
+            pub normalize: Normalize,
+            $( $(#[$doc])* pub $name: $ty, )*
+        }
+
+        impl SessionConfig {
+            fn fill(input: &SessionConfigInput) -> SessionConfig {
+                let preset = input.preset.unwrap_or_default();
+                let robust = preset == Preset::Robust;
+                SessionConfig {
+                    preset,
+                    features: input.features.clone().unwrap_or_default(),
+                    drift_estimator: input.drift_estimator.unwrap_or(if robust { DriftEstimator::Debiased } else { DriftEstimator::Plain }),
+                    key_aggregate: input.key_aggregate.unwrap_or(if robust { KeyAggregate::Mean } else { KeyAggregate::Max }),
+                    gap_aggregate: input.gap_aggregate.unwrap_or(if robust { GapAggregate::Quantile } else { GapAggregate::Min }),
+                    gap_scale: input.gap_scale.unwrap_or(if robust { GapScale::Relative } else { GapScale::Absolute }),
+                    normalize: input.normalize.unwrap_or(if robust { Normalize::Warmup } else { Normalize::None }),
+                    $( $name: input.$name.unwrap_or($default), )*
+                }
+            }
+        }
+    };
+}
+
+config_fields! {
+    /// Reward/transition window length in steps.
+    w1: u64 = 5000,
+    /// Curvature lag in steps (a positive multiple of `h`).
+    w2: u64 = 15000,
+    /// Scheduler period: a tick at every positive multiple of `h`.
+    h: u64 = 1000,
+    /// EMA coefficient β ∈ [0, 1).
+    ema_beta: f64 = 0.9,
+    /// Δ_hys > 0 in units of the smoothed (normalised, clipped) proxies.
+    hysteresis: f64 = 0.05,
+    hysteresis_reference: HysteresisReference = HysteresisReference::LastApplied,
+    /// Defined ticks whose raw mean is the `warmup` normaliser.
+    warmup_ticks: u64 = 20,
+    /// Floor on every normaliser (warm-up mean, running mean, running std).
+    warmup_floor: f64 = 1e-3,
+    /// Smoothed proxies are clipped to [0, clip_max] after normalisation.
+    clip_max: f64 = 10.0,
+    /// N: a key is eligible only with ≥ N samples in both windows.
+    min_samples: u64 = 8,
+    /// M: transitions sampled (with replacement, seeded) from the recent window; 0 = all keys.
+    minibatch: u64 = 256,
+    seed: u64 = 0,
+    lipschitz_scale: f64 = 1.0,
+    gap_epsilon: f64 = 0.01,
+    delta: f64 = 1e-3,
+    /// Quantile level for `key_aggregate = quantile`.
+    key_quantile: f64 = 0.9,
+    /// Quantile level for `gap_aggregate = quantile`.
+    gap_quantile: f64 = 0.1,
+    eta_direction: EtaDirection = EtaDirection::Down,
+    eta0: f64 = 3e-4,
+    eta_min: f64 = 3e-5,
+    eta_max: f64 = 3e-4,
+    nu0: f64 = 5e-3,
+    nu_min: f64 = 2.5e-4,
+    nu_max: f64 = 5e-3,
+    lambda0: f64 = 1e-4,
+    lambda_max: f64 = 1e-2,
+    alpha1: f64 = 1.0,
+    alpha2: f64 = 1.0,
+    beta1: f64 = 1.0,
+    beta2: f64 = 0.01,
+    c1: f64 = 1.0,
+    c2: f64 = 1.0,
+    depth0: u32 = 8,
+    depth_max: u32 = 32,
+    budget0: u32 = 64,
+    budget_max: u32 = 1024,
+    g1: f64 = 1.0,
+    g2: f64 = 1.0,
+    g3: f64 = 0.05,
+    /// The trainer's discount; used only for the geometric load.
+    gamma: f64 = 0.99,
+    /// Regime label thresholds on the smoothed proxies (App. B rule of thumb).
+    regime_pl: f64 = 0.1,
+    regime_curv: f64 = 0.1,
+    regime_kink: f64 = 0.5,
+    /// Most transitions that may share one step (parallel environments); bounds the windows.
+    transitions_per_step: u64 = 1,
+}
+
+fn invalid(field: &str, message: impl Into<String>) -> OnlineError {
+    OnlineError::InvalidConfig {
+        field: field.to_string(),
+        message: message.into(),
+    }
+}
+
+fn finite_nonneg(field: &str, x: f64) -> Result<()> {
+    if !x.is_finite() || x < 0.0 {
+        return Err(invalid(field, format!("must be finite and ≥ 0, got {x}")));
+    }
+    Ok(())
+}
+
+fn finite_pos(field: &str, x: f64) -> Result<()> {
+    if !x.is_finite() || x <= 0.0 {
+        return Err(invalid(field, format!("must be finite and > 0, got {x}")));
+    }
+    Ok(())
+}
+
+fn unit_interval(field: &str, x: f64) -> Result<()> {
+    if !(0.0..=1.0).contains(&x) {
+        return Err(invalid(field, format!("must be in [0, 1], got {x}")));
+    }
+    Ok(())
+}
+
+fn dim_ok(field: &str, d: usize) -> Result<()> {
+    if d == 0 || d > MAX_DIM {
+        return Err(invalid(field, format!("must be in 1..={MAX_DIM}, got {d}")));
+    }
+    Ok(())
+}
+
+/// Bytes one stored transition takes in the window ring, by features.
+pub(crate) fn ring_row_bytes(features: &Features) -> u64 {
+    // step (8) + key slot (4) + reward (8) + next-state slot (4) or φ row.
+    match features {
+        Features::Tabular(_) => 24,
+        Features::Vector(v) => 20 + 8 * v.phi_dim() as u64,
+    }
+}
+
+/// Bytes of one key's accumulators (worst case every transition has its own key).
+pub(crate) fn key_bytes(features: &Features) -> u64 {
+    // KeyAcc + hash-map entry; tabular adds one next-state slot and its map entry.
+    match features {
+        Features::Tabular(_) => 96 + 24 + 32 + 24,
+        Features::Vector(v) => 96 + 24 + 16 * v.phi_dim() as u64,
+    }
 }
 
 impl SessionConfig {
     /// Apply the preset, then explicit fields, then validate (naming the field on failure).
     pub fn resolve(input: &SessionConfigInput) -> crate::online::Result<Self> {
-        let _ = input;
-        todo!("online core")
+        let config = SessionConfig::fill(input);
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Check every invariant listed in the module header.
+    pub fn validate(&self) -> Result<()> {
+        let c = self;
+        if c.w1 == 0 || c.w1 > MAX_W1 {
+            return Err(invalid(
+                "w1",
+                format!("must be in 1..={MAX_W1}, got {}", c.w1),
+            ));
+        }
+        if c.h == 0 || c.h > MAX_W1 {
+            return Err(invalid(
+                "h",
+                format!("must be in 1..={MAX_W1}, got {}", c.h),
+            ));
+        }
+        if c.w2 == 0 || c.w2 % c.h != 0 {
+            return Err(invalid(
+                "w2",
+                format!(
+                    "must be a positive multiple of h (w2 % h != 0: {} % {} = {})",
+                    c.w2,
+                    c.h,
+                    c.w2 % c.h
+                ),
+            ));
+        }
+        if c.w2 > 100 * MAX_W1 {
+            return Err(invalid("w2", format!("must be ≤ {}", 100 * MAX_W1)));
+        }
+        if !(0.0..1.0).contains(&c.ema_beta) {
+            return Err(invalid(
+                "ema_beta",
+                format!("β must be in [0, 1), got {}", c.ema_beta),
+            ));
+        }
+        finite_pos("hysteresis", c.hysteresis)?;
+        if c.warmup_ticks == 0 || c.warmup_ticks > 1_000_000 {
+            return Err(invalid("warmup_ticks", "must be in 1..=1000000"));
+        }
+        finite_pos("warmup_floor", c.warmup_floor)?;
+        finite_pos("clip_max", c.clip_max)?;
+        if c.min_samples == 0 {
+            return Err(invalid("min_samples", "must be ≥ 1"));
+        }
+        if c.minibatch > 1_000_000 {
+            return Err(invalid(
+                "minibatch",
+                "must be ≤ 1000000 (0 = all eligible keys)",
+            ));
+        }
+        finite_nonneg("lipschitz_scale", c.lipschitz_scale)?;
+        finite_nonneg("gap_epsilon", c.gap_epsilon)?;
+        finite_pos("delta", c.delta)?;
+        unit_interval("key_quantile", c.key_quantile)?;
+        unit_interval("gap_quantile", c.gap_quantile)?;
+        finite_pos("eta0", c.eta0)?;
+        finite_nonneg("eta_min", c.eta_min)?;
+        finite_nonneg("eta_max", c.eta_max)?;
+        if c.eta_min > c.eta_max {
+            return Err(invalid(
+                "eta_min",
+                format!("eta_min {} > eta_max {}", c.eta_min, c.eta_max),
+            ));
+        }
+        finite_pos("nu0", c.nu0)?;
+        finite_nonneg("nu_min", c.nu_min)?;
+        finite_nonneg("nu_max", c.nu_max)?;
+        if c.nu_min > c.nu_max {
+            return Err(invalid(
+                "nu_min",
+                format!("nu_min {} > nu_max {}", c.nu_min, c.nu_max),
+            ));
+        }
+        finite_nonneg("lambda0", c.lambda0)?;
+        finite_nonneg("lambda_max", c.lambda_max)?;
+        if c.lambda0 > c.lambda_max {
+            return Err(invalid(
+                "lambda0",
+                format!("lambda0 {} > lambda_max {}", c.lambda0, c.lambda_max),
+            ));
+        }
+        for (name, x) in [
+            ("alpha1", c.alpha1),
+            ("alpha2", c.alpha2),
+            ("beta1", c.beta1),
+            ("beta2", c.beta2),
+            ("c1", c.c1),
+            ("c2", c.c2),
+            ("g1", c.g1),
+            ("g2", c.g2),
+            ("g3", c.g3),
+            ("regime_pl", c.regime_pl),
+            ("regime_curv", c.regime_curv),
+            ("regime_kink", c.regime_kink),
+        ] {
+            finite_nonneg(name, x)?;
+        }
+        if c.depth0 > c.depth_max {
+            return Err(invalid(
+                "depth0",
+                format!("depth0 {} > depth_max {}", c.depth0, c.depth_max),
+            ));
+        }
+        if c.budget0 > c.budget_max {
+            return Err(invalid(
+                "budget0",
+                format!("budget0 {} > budget_max {}", c.budget0, c.budget_max),
+            ));
+        }
+        if !(0.0..1.0).contains(&c.gamma) {
+            return Err(invalid(
+                "gamma",
+                format!("must be in [0, 1), got {}", c.gamma),
+            ));
+        }
+        if c.transitions_per_step == 0 || c.transitions_per_step > 1_000_000 {
+            return Err(invalid("transitions_per_step", "must be in 1..=1000000"));
+        }
+        match &c.features {
+            Features::Tabular(t) => {
+                for (name, n) in [
+                    ("features.tabular.n_states", t.n_states),
+                    ("features.tabular.n_actions", t.n_actions),
+                ] {
+                    if let Some(n) = n {
+                        if n == 0 || n > 1 << 32 {
+                            return Err(invalid(name, format!("must be in 1..=2^32, got {n}")));
+                        }
+                    }
+                }
+            }
+            Features::Vector(v) => {
+                dim_ok("features.vector.dim", v.dim)?;
+                if let Some(d) = v.state_dim {
+                    dim_ok("features.vector.state_dim", d)?;
+                }
+                if let Some(d) = v.action_dim {
+                    dim_ok("features.vector.action_dim", d)?;
+                }
+                match v.keying {
+                    Some(Keying::Grid(w)) => finite_pos("features.vector.keying.grid", w)?,
+                    Some(Keying::Simhash(bits)) if bits == 0 || bits > 64 => {
+                        return Err(invalid(
+                            "features.vector.keying.simhash",
+                            format!("bits must be in 1..=64, got {bits}"),
+                        ));
+                    }
+                    Some(Keying::Simhash(_)) | None => {}
+                }
+                if v.action_dim.is_some() && v.keying.is_none() {
+                    return Err(invalid(
+                        "features.vector.action_dim",
+                        "continuous actions need a `keying` quantiser to be keyed",
+                    ));
+                }
+                if let Some(PhiMap::RandomFeatures(m)) = v.phi_map {
+                    dim_ok("features.vector.phi_map.random_features", m)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The most transitions the windows can hold at once: 2·w1 + h steps (the windows plus the
+    /// steps pending until the next tick) at `transitions_per_step` each.
+    pub fn window_capacity(&self) -> u64 {
+        (2 * self.w1 + self.h) * self.transitions_per_step
     }
 
     /// Estimated bytes of state this session can hold at full windows, for the per-session cap.
+    /// Worst case: every stored transition has its own key. History is counted by the store.
     pub fn memory_estimate_bytes(&self) -> u64 {
-        todo!("online core")
+        let rows = self.window_capacity();
+        let phi_map = match &self.features {
+            Features::Vector(v) => match v.phi_map {
+                Some(PhiMap::RandomFeatures(m)) => (m * (v.dim + 1) * 8) as u64,
+                None => 0,
+            },
+            Features::Tabular(_) => 0,
+        };
+        // The ring grows by doubling: up to 2× its live rows.
+        let ring = 2 * rows * ring_row_bytes(&self.features);
+        let keys = rows * key_bytes(&self.features);
+        let curvature_lag = (self.w2 / self.h + 2) * 16;
+        ring + keys + phi_map + curvature_lag + 4096
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn input(json: &str) -> SessionConfigInput {
+        serde_json::from_str(json).expect("valid config JSON")
+    }
+
+    #[test]
+    fn an_empty_input_resolves_to_the_paper_defaults() {
+        let c = SessionConfig::resolve(&SessionConfigInput::default()).unwrap();
+        assert_eq!((c.w1, c.w2, c.h), (5000, 15000, 1000));
+        assert_eq!(c.preset, Preset::Paper);
+        assert_eq!(c.drift_estimator, DriftEstimator::Plain);
+        assert_eq!(c.key_aggregate, KeyAggregate::Max);
+        assert_eq!(c.gap_aggregate, GapAggregate::Min);
+        assert_eq!(c.gap_scale, GapScale::Absolute);
+        assert_eq!(c.normalize, Normalize::None);
+        assert_eq!(c.features, Features::Tabular(TabularFeatures::default()));
+        assert_eq!(c.eta0, 3e-4);
+        assert_eq!(c.beta2, 0.01);
+        assert_eq!(c.g3, 0.05);
+    }
+
+    #[test]
+    fn the_robust_preset_switches_five_choices_and_explicit_fields_override_it() {
+        let c = SessionConfig::resolve(&input(r#"{"preset":"robust"}"#)).unwrap();
+        assert_eq!(c.drift_estimator, DriftEstimator::Debiased);
+        assert_eq!(c.key_aggregate, KeyAggregate::Mean);
+        assert_eq!(c.gap_aggregate, GapAggregate::Quantile);
+        assert_eq!(c.gap_scale, GapScale::Relative);
+        assert_eq!(c.normalize, Normalize::Warmup);
+        let c = SessionConfig::resolve(&input(
+            r#"{"preset":"robust","key_aggregate":"max","normalize":"zscore"}"#,
+        ))
+        .unwrap();
+        assert_eq!(c.key_aggregate, KeyAggregate::Max);
+        assert_eq!(c.normalize, Normalize::Zscore);
+        assert_eq!(c.drift_estimator, DriftEstimator::Debiased);
+    }
+
+    #[test]
+    fn features_accept_the_bare_name_and_the_tagged_objects() {
+        let c = input(r#"{"features":"tabular"}"#);
+        assert_eq!(c.features, Some(Features::default()));
+        let c = input(r#"{"features":{"tabular":{"n_states":10}}}"#);
+        assert_eq!(
+            c.features,
+            Some(Features::Tabular(TabularFeatures {
+                n_states: Some(10),
+                n_actions: None
+            }))
+        );
+        let c = input(
+            r#"{"features":{"vector":{"dim":4,"keying":{"grid":0.5},"phi_map":{"random_features":16},"action_dim":2}}}"#,
+        );
+        let Some(Features::Vector(v)) = c.features else {
+            panic!("vector features")
+        };
+        assert_eq!(v.keying, Some(Keying::Grid(0.5)));
+        assert_eq!(v.phi_dim(), 16);
+        assert_eq!(v.action_dim, Some(2));
+        assert!(serde_json::from_str::<SessionConfigInput>(r#"{"features":"vectorish"}"#).is_err());
+    }
+
+    #[test]
+    fn a_resolved_config_round_trips_through_json() {
+        let c = SessionConfig::resolve(&input(
+            r#"{"features":{"vector":{"dim":3,"keying":{"simhash":8}}}}"#,
+        ))
+        .unwrap();
+        let back: SessionConfig =
+            serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    fn refused_field(json: &str) -> String {
+        match SessionConfig::resolve(&input(json)) {
+            Err(OnlineError::InvalidConfig { field, .. }) => field,
+            other => panic!("expected InvalidConfig for {json}, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn inconsistent_configs_are_refused_naming_the_field() {
+        assert_eq!(refused_field(r#"{"w2":1500}"#), "w2");
+        assert_eq!(refused_field(r#"{"ema_beta":1.0}"#), "ema_beta");
+        assert_eq!(refused_field(r#"{"ema_beta":-0.1}"#), "ema_beta");
+        assert_eq!(refused_field(r#"{"eta_min":1.0}"#), "eta_min");
+        assert_eq!(refused_field(r#"{"nu_min":1.0}"#), "nu_min");
+        assert_eq!(refused_field(r#"{"hysteresis":0}"#), "hysteresis");
+        assert_eq!(refused_field(r#"{"hysteresis":-1}"#), "hysteresis");
+        assert_eq!(refused_field(r#"{"h":0}"#), "h");
+        assert_eq!(refused_field(r#"{"w1":0}"#), "w1");
+        assert_eq!(refused_field(r#"{"delta":0}"#), "delta");
+        assert_eq!(refused_field(r#"{"depth0":40}"#), "depth0");
+        assert_eq!(refused_field(r#"{"budget0":4000}"#), "budget0");
+        assert_eq!(refused_field(r#"{"lambda0":1}"#), "lambda0");
+        assert_eq!(refused_field(r#"{"gamma":1}"#), "gamma");
+        assert_eq!(refused_field(r#"{"min_samples":0}"#), "min_samples");
+        assert_eq!(refused_field(r#"{"key_quantile":1.5}"#), "key_quantile");
+        assert_eq!(
+            refused_field(r#"{"features":{"vector":{"dim":0}}}"#),
+            "features.vector.dim"
+        );
+        assert_eq!(
+            refused_field(r#"{"features":{"vector":{"dim":3,"keying":{"simhash":65}}}}"#),
+            "features.vector.keying.simhash"
+        );
+        assert_eq!(
+            refused_field(r#"{"features":{"vector":{"dim":3,"keying":{"grid":0}}}}"#),
+            "features.vector.keying.grid"
+        );
+        assert_eq!(
+            refused_field(r#"{"features":{"vector":{"dim":3,"action_dim":2}}}"#),
+            "features.vector.action_dim"
+        );
+    }
+
+    #[test]
+    fn unknown_fields_are_refused() {
+        assert!(serde_json::from_str::<SessionConfigInput>(r#"{"w3":1}"#).is_err());
+    }
+
+    #[test]
+    fn the_memory_estimate_grows_with_the_window_and_the_feature_dim() {
+        let small = SessionConfig::resolve(&input(r#"{"w1":100,"h":100}"#)).unwrap();
+        let big = SessionConfig::resolve(&input(r#"{"w1":10000,"h":100}"#)).unwrap();
+        // Capacities 300 and 20,100 rows: the estimate is dominated by the rows.
+        assert!(big.memory_estimate_bytes() > 25 * small.memory_estimate_bytes());
+        let vec = SessionConfig::resolve(&input(r#"{"features":{"vector":{"dim":64}}}"#)).unwrap();
+        let tab = SessionConfig::resolve(&SessionConfigInput::default()).unwrap();
+        assert!(vec.memory_estimate_bytes() > 10 * tab.memory_estimate_bytes());
     }
 }

@@ -6,11 +6,16 @@
 //! - proxies are evaluated only at ticks (steps that are multiples of `h`) and depend only on the
 //!   transitions with step ≤ tick, never on how the stream was cut into batches.
 
+pub mod batch;
 pub mod config;
 pub mod error;
+pub mod features;
+pub mod gap;
 pub mod schedule;
 pub mod session;
+pub mod smoothing;
 pub mod store;
+pub mod window;
 
 pub use config::{SessionConfig, SessionConfigInput};
 pub use error::{OnlineError, Result};

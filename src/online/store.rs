@@ -2,17 +2,22 @@
 //! never blocks another; a `watch` channel per session carries schedule changes to long-polls and
 //! Server-Sent Events.
 //!
-//! CONTRACT (skeleton): public types and method signatures are fixed; bodies by the online-core
-//! owner.
+//! Locking: the store's map lock is held only to look up, insert or remove an `Arc`; all work on
+//! a session happens under that session's own `std::sync::Mutex` (ticks are short, CPU-bound and
+//! never await). A poisoned session mutex (a panic mid-ingest) is recovered rather than
+//! propagated: validation runs before any mutation, so the state is consistent.
 
-use std::collections::BTreeMap;
-use std::sync::Arc;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 
 use serde::Deserialize;
+use tokio::sync::watch;
+use utoipa::ToSchema;
 
+use crate::online::session::{DEFAULT_HISTORY_LEN, HISTORY_ENTRY_BYTES};
 use crate::online::{
-    HistoryEntry, IngestOutcome, QSnapshot, Result, Schedule, SessionConfigInput, SessionDetail,
-    SessionSummary, SnapshotOutcome, TransitionBatch,
+    HistoryEntry, IngestOutcome, OnlineError, QSnapshot, Result, Schedule, Session, SessionConfig,
+    SessionConfigInput, SessionDetail, SessionSummary, SnapshotOutcome, TransitionBatch,
 };
 
 /// Server-wide caps the store enforces.
@@ -24,7 +29,7 @@ pub struct StoreLimits {
 }
 
 /// `POST /v1/sessions` body.
-#[derive(Clone, Debug, Default, Deserialize)]
+#[derive(Clone, Debug, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CreateSession {
     pub id: Option<String>,
@@ -34,39 +39,123 @@ pub struct CreateSession {
     pub labels: BTreeMap<String, String>,
 }
 
+/// Longest accepted session id; ids are also limited to `[A-Za-z0-9._-]` so they are safe in
+/// paths and metric labels.
+pub const MAX_ID_LEN: usize = 128;
+
 pub struct SessionStore {
-    // … (online-core owner)
+    limits: StoreLimits,
+    history_len: usize,
+    sessions: RwLock<HashMap<String, Arc<SessionHandle>>>,
+}
+
+fn check_id(id: &str) -> Result<()> {
+    let ok = !id.is_empty()
+        && id.len() <= MAX_ID_LEN
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+    if ok {
+        Ok(())
+    } else {
+        Err(OnlineError::InvalidConfig {
+            field: "id".into(),
+            message: format!("must be 1..={MAX_ID_LEN} characters of [A-Za-z0-9._-], got {id:?}"),
+        })
+    }
 }
 
 impl SessionStore {
     pub fn new(limits: StoreLimits) -> Self {
-        let _ = limits;
-        todo!("online core")
+        SessionStore {
+            limits,
+            history_len: DEFAULT_HISTORY_LEN,
+            sessions: RwLock::new(HashMap::new()),
+        }
+    }
+
+    /// Bound every new session's per-tick history ring (the server's `limits.history_len`).
+    pub fn with_history_len(mut self, history_len: usize) -> Self {
+        self.history_len = history_len;
+        self
+    }
+
+    pub fn limits(&self) -> &StoreLimits {
+        &self.limits
+    }
+
+    fn map_read(&self) -> std::sync::RwLockReadGuard<'_, HashMap<String, Arc<SessionHandle>>> {
+        self.sessions.read().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn map_write(&self) -> std::sync::RwLockWriteGuard<'_, HashMap<String, Arc<SessionHandle>>> {
+        self.sessions.write().unwrap_or_else(|e| e.into_inner())
     }
 
     /// Create a session (a fresh id when none is given). Refuses an existing id, a bad config,
     /// or a server cap.
     pub fn create(&self, request: CreateSession) -> Result<Arc<SessionHandle>> {
-        let _ = request;
-        todo!("online core")
+        let config = SessionConfig::resolve(&request.config)?;
+        let estimate =
+            config.memory_estimate_bytes() + self.history_len as u64 * HISTORY_ENTRY_BYTES;
+        if estimate > self.limits.max_session_bytes {
+            return Err(OnlineError::InvalidConfig {
+                field: "w1".into(),
+                message: format!(
+                    "memory estimate {estimate} bytes exceeds the per-session budget of {} bytes \
+                     (lower w1, transitions_per_step or the feature dimension)",
+                    self.limits.max_session_bytes
+                ),
+            });
+        }
+        let id = match request.id {
+            Some(id) => {
+                check_id(&id)?;
+                id
+            }
+            None => uuid::Uuid::new_v4().to_string(),
+        };
+        let mut map = self.map_write();
+        if map.contains_key(&id) {
+            return Err(OnlineError::SessionExists { id });
+        }
+        if map.len() >= self.limits.max_sessions {
+            return Err(OnlineError::LimitExceeded {
+                limit: "max_sessions".into(),
+                message: format!("{} sessions are live already", map.len()),
+            });
+        }
+        let mut session = Session::new(id.clone(), request.labels, config);
+        session.set_history_len(self.history_len);
+        let handle = Arc::new(SessionHandle::new(session));
+        map.insert(id, handle.clone());
+        Ok(handle)
     }
 
     pub fn get(&self, id: &str) -> Result<Arc<SessionHandle>> {
-        let _ = id;
-        todo!("online core")
+        self.map_read()
+            .get(id)
+            .cloned()
+            .ok_or_else(|| OnlineError::SessionNotFound { id: id.to_string() })
     }
 
+    /// Every session's summary, sorted by id.
     pub fn list(&self) -> Vec<SessionSummary> {
-        todo!("online core")
+        let handles: Vec<Arc<SessionHandle>> = self.map_read().values().cloned().collect();
+        let mut out: Vec<SessionSummary> = handles.iter().map(|h| h.summary()).collect();
+        out.sort_by(|a, b| a.id.cmp(&b.id));
+        out
     }
 
     pub fn delete(&self, id: &str) -> Result<()> {
-        let _ = id;
-        todo!("online core")
+        self.map_write()
+            .remove(id)
+            .map(|_| ())
+            .ok_or_else(|| OnlineError::SessionNotFound { id: id.to_string() })
     }
 
     pub fn len(&self) -> usize {
-        todo!("online core")
+        self.map_read().len()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -76,43 +165,65 @@ impl SessionStore {
 
 /// A live session: the state behind a mutex and the channel that announces schedule changes.
 pub struct SessionHandle {
-    // … (online-core owner)
+    id: String,
+    state: Mutex<Session>,
+    updates: watch::Sender<Schedule>,
 }
 
 impl SessionHandle {
+    pub fn new(session: Session) -> Self {
+        let (updates, _) = watch::channel(session.schedule().clone());
+        SessionHandle {
+            id: session.id.clone(),
+            state: Mutex::new(session),
+            updates,
+        }
+    }
+
     pub fn id(&self) -> &str {
-        todo!("online core")
+        &self.id
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Session> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Run `f` on the session under its lock (tests, snapshots, advanced callers).
+    pub fn with_session<T>(&self, f: impl FnOnce(&mut Session) -> T) -> T {
+        f(&mut self.lock())
     }
 
     /// Validate and apply a batch; notify subscribers if the schedule version moved.
     pub fn ingest(&self, batch: TransitionBatch) -> Result<IngestOutcome> {
-        let _ = batch;
-        todo!("online core")
+        let outcome = self.lock().ingest(batch)?;
+        if outcome.updates > 0 {
+            self.updates.send_replace(outcome.schedule.clone());
+        }
+        Ok(outcome)
     }
 
     pub fn q_snapshot(&self, snapshot: QSnapshot) -> Result<SnapshotOutcome> {
-        let _ = snapshot;
-        todo!("online core")
+        self.lock().q_snapshot(snapshot)
     }
 
     pub fn schedule(&self) -> Schedule {
-        todo!("online core")
+        self.lock().schedule().clone()
     }
 
     /// Receives the schedule after every applied update (for long-poll and SSE).
     pub fn subscribe(&self) -> tokio::sync::watch::Receiver<Schedule> {
-        todo!("online core")
+        self.updates.subscribe()
     }
 
     pub fn detail(&self) -> SessionDetail {
-        todo!("online core")
+        self.lock().detail()
     }
 
     pub fn summary(&self) -> SessionSummary {
-        todo!("online core")
+        self.lock().summary()
     }
 
     pub fn history(&self) -> Vec<HistoryEntry> {
-        todo!("online core")
+        self.lock().history()
     }
 }
