@@ -227,3 +227,122 @@ impl SessionHandle {
         self.lock().history()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn store(max_sessions: usize) -> SessionStore {
+        SessionStore::new(StoreLimits {
+            max_sessions,
+            max_session_bytes: 64 * 1024 * 1024,
+        })
+    }
+
+    fn create(store: &SessionStore, body: serde_json::Value) -> Result<Arc<SessionHandle>> {
+        store.create(serde_json::from_value(body).expect("create body"))
+    }
+
+    fn batch(n: usize) -> TransitionBatch {
+        serde_json::from_value(json!({
+            "s": vec![0; n], "a": vec![0; n], "r": vec![1.0; n], "s_next": vec![0; n]
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn sessions_are_created_listed_found_and_deleted() {
+        let store = store(10);
+        let a = create(&store, json!({"id": "run-1", "labels": {"env": "ring"}})).unwrap();
+        assert_eq!(a.id(), "run-1");
+        let b = create(&store, json!({})).unwrap();
+        assert_eq!(b.id().len(), 36, "a fresh uuid");
+        assert_eq!(store.len(), 2);
+        let ids: Vec<String> = store.list().into_iter().map(|s| s.id).collect();
+        let mut sorted = ids.clone();
+        sorted.sort();
+        assert_eq!(ids, sorted);
+        assert_eq!(store.get("run-1").unwrap().detail().labels["env"], "ring");
+        store.delete("run-1").unwrap();
+        assert!(matches!(
+            store.get("run-1"),
+            Err(OnlineError::SessionNotFound { .. })
+        ));
+        assert!(matches!(
+            store.delete("run-1"),
+            Err(OnlineError::SessionNotFound { .. })
+        ));
+        assert_eq!(store.len(), 1);
+    }
+
+    #[test]
+    fn duplicate_ids_caps_bad_ids_and_bad_configs_are_refused() {
+        let store = store(2);
+        create(&store, json!({"id": "x"})).unwrap();
+        assert!(matches!(
+            create(&store, json!({"id": "x"})),
+            Err(OnlineError::SessionExists { .. })
+        ));
+        assert!(matches!(
+            create(&store, json!({"id": "a/b"})),
+            Err(OnlineError::InvalidConfig { field, .. }) if field == "id"
+        ));
+        assert!(matches!(
+            create(&store, json!({"config": {"w2": 7}})),
+            Err(OnlineError::InvalidConfig { field, .. }) if field == "w2"
+        ));
+        create(&store, json!({})).unwrap();
+        assert!(matches!(
+            create(&store, json!({})),
+            Err(OnlineError::LimitExceeded { limit, .. }) if limit == "max_sessions"
+        ));
+    }
+
+    #[test]
+    fn a_session_over_the_memory_budget_is_refused_at_creation() {
+        let store = store(10);
+        let huge = json!({"config": {"w1": 10_000_000, "features": {"vector": {"dim": 512}}}});
+        assert!(matches!(
+            create(&store, huge),
+            Err(OnlineError::InvalidConfig { field, message }) if field == "w1" && message.contains("budget")
+        ));
+        assert!(store.is_empty());
+    }
+
+    #[test]
+    fn subscribers_see_every_applied_update_and_only_those() {
+        let store = store(10);
+        let h = create(
+            &store,
+            json!({"config": {"w1": 4, "w2": 4, "h": 4, "min_samples": 1, "minibatch": 0}}),
+        )
+        .unwrap();
+        let mut rx = h.subscribe();
+        assert_eq!(rx.borrow_and_update().version, 0);
+        // Constant rewards: no drift, the schedule is held, nothing is announced.
+        h.ingest(batch(12)).unwrap();
+        assert!(!rx.has_changed().unwrap());
+        let mut drifting = batch(4);
+        drifting.r = vec![5.0; 4];
+        let out = h.ingest(drifting).unwrap();
+        assert_eq!(out.updates, 1);
+        assert!(rx.has_changed().unwrap());
+        assert_eq!(rx.borrow_and_update().version, 1);
+        assert_eq!(h.schedule().version, 1);
+        assert_eq!(h.history().len(), 4);
+        assert_eq!(h.summary().version, 1);
+    }
+
+    #[test]
+    fn the_history_ring_is_bounded_by_the_store_setting() {
+        let store = store(10).with_history_len(3);
+        let h = create(&store, json!({"config": {"h": 1, "w1": 2, "w2": 2}})).unwrap();
+        h.ingest(batch(10)).unwrap();
+        let ticks: Vec<u64> = h.history().iter().map(|e| e.tick).collect();
+        assert_eq!(ticks, [8, 9, 10]);
+        let d = h.detail();
+        assert_eq!((d.ticks_total, d.transitions_total), (10, 10));
+        assert!(d.memory_bytes > 0);
+    }
+}
