@@ -5,7 +5,9 @@
 pub mod certificates;
 pub mod error;
 pub mod extract;
+pub mod ingest;
 pub mod ops;
+pub mod schedule;
 pub mod sessions;
 
 pub use error::ApiError;

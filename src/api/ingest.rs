@@ -1,0 +1,324 @@
+//! Ingest (SPEC §1.6): columnar transition batches as one JSON document or as a long-lived NDJSON
+//! stream, and Q-value snapshots.
+//!
+//! Invariants kept here (the core keeps "a refused batch changes nothing"):
+//! - a JSON batch is one `ingest` call, so it is validated whole before anything is applied;
+//! - an NDJSON body is read incrementally and each line is its own `ingest` call, applied as it
+//!   arrives, so the schedule is current while the body still streams; the first bad line ends
+//!   the request with its 4xx, and the lines before it stay applied;
+//! - CPU work of a large batch (parsing and ticks) runs on the blocking pool, so a 4,096-row batch
+//!   does not stall the runtime's worker threads;
+//! - every accepted batch and snapshot is recorded in the metrics.
+
+use std::sync::Arc;
+
+use axum::body::Body;
+use axum::extract::{Path, Request, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use futures::StreamExt;
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::api::sessions::{body_kind, from_value, parse_json, read_body, BodyKind};
+use crate::api::{ApiError, Json};
+use crate::online::{
+    IngestOutcome, QSnapshot, Schedule, SessionHandle, SnapshotOutcome, TransitionBatch,
+};
+use crate::startup::AppState;
+
+/// Bodies (or NDJSON lines) above this size are parsed and applied on the blocking pool. Measured
+/// (docs/online-api.md): a 4,096-row tabular batch is ~100 KB and costs well over 1 ms of parsing
+/// plus ingest, a handful of rows a few microseconds, for which a thread hop would cost more.
+const BLOCKING_THRESHOLD_BYTES: usize = 16 * 1024;
+
+/// Ingest transitions: a columnar JSON batch (validated whole) or an NDJSON stream (per line).
+#[utoipa::path(post, path = "/v1/sessions/{id}/transitions", tag = "sessions",
+    params(("id" = String, Path, description = "session id")),
+    request_body(
+        description = "`application/json`: one columnar batch `{t?, s, a, r, s_next}` (tabular) or `{t?, key?|state?, a, r, phi_next}` (vector). `application/x-ndjson`: one batch or one transition object per line.",
+        content(
+            (Object = "application/json"),
+            (String = "application/x-ndjson"),
+        )),
+    responses(
+        (status = 200, description = "`{accepted, step, ticks, updates, holds, schedule}` (NDJSON adds `lines`)", body = Object),
+        (status = 400, description = "malformed JSON (`field` is the path)"),
+        (status = 404, description = "unknown session"),
+        (status = 409, description = "a step below the session's step"),
+        (status = 413, description = "body (JSON) or line (NDJSON) larger than `limits.max_body_bytes`"),
+        (status = 415, description = "neither `application/json` nor `application/x-ndjson`"),
+        (status = 422, description = "invalid batch: non-finite, ragged, wrong dimension, out-of-range id"),
+    ))]
+pub async fn post_transitions(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    request: Request,
+) -> Result<Response, ApiError> {
+    let handle = state.sessions.get(&id)?;
+    match body_kind(&request, true)? {
+        BodyKind::Json => {
+            let bytes = read_body(request).await?;
+            let outcome = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
+                let handle = handle.clone();
+                run_blocking(move || {
+                    let batch: TransitionBatch = parse_json(&bytes)?;
+                    Ok(handle.ingest(batch)?)
+                })
+                .await?
+            } else {
+                let batch: TransitionBatch = parse_json(&bytes)?;
+                handle.ingest(batch)?
+            };
+            record(&state, &id, &outcome);
+            Ok(Json(outcome).into_response())
+        }
+        BodyKind::Ndjson => Ok(ingest_ndjson(state, handle, request.into_body()).await),
+    }
+}
+
+/// Run `work` on the blocking pool inside the caller's tracing span.
+async fn run_blocking<T: Send + 'static>(
+    work: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    let span = tracing::Span::current();
+    tokio::task::spawn_blocking(move || span.in_scope(work))
+        .await
+        .map_err(ApiError::internal)?
+}
+
+fn record(state: &AppState, id: &str, outcome: &IngestOutcome) {
+    state.metrics.record_ingest(
+        id,
+        outcome.accepted,
+        outcome.updates,
+        outcome.holds,
+        &outcome.tick_seconds,
+        &outcome.schedule,
+    );
+    // A DELETE that raced this request must not leave series behind.
+    if state.sessions.get(id).is_err() {
+        state.metrics.remove_session(id);
+    }
+}
+
+/// The answer to a fully applied NDJSON stream.
+#[derive(Serialize)]
+struct NdjsonOutcome {
+    accepted: usize,
+    step: u64,
+    ticks: u64,
+    updates: u64,
+    holds: u64,
+    /// Non-empty lines applied.
+    lines: u64,
+    schedule: Schedule,
+}
+
+/// The error body of a stream that ended at a bad line: our usual `{"error": {code, message,
+/// field}}` plus where it stopped, so a client can resume after the applied lines.
+#[derive(Serialize)]
+struct NdjsonErrorBody {
+    error: NdjsonErrorDetail,
+}
+
+#[derive(Serialize)]
+struct NdjsonErrorDetail {
+    code: &'static str,
+    message: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    field: Option<String>,
+    /// 1-based physical line of the body that failed.
+    line: u64,
+    /// Non-empty lines before it that were applied (and stay applied).
+    applied_lines: u64,
+    applied_transitions: usize,
+}
+
+struct NdjsonProgress {
+    accepted: usize,
+    ticks: u64,
+    updates: u64,
+    holds: u64,
+    lines: u64,
+    last: Option<IngestOutcome>,
+}
+
+/// Read `body` incrementally, apply each line as it completes, stop at the first bad one.
+async fn ingest_ndjson(state: AppState, handle: Arc<SessionHandle>, body: Body) -> Response {
+    let limit = state.config.limits.max_body_bytes;
+    let mut stream = body.into_data_stream();
+    let mut buffer: Vec<u8> = Vec::new();
+    let mut line_no: u64 = 0;
+    let mut progress = NdjsonProgress {
+        accepted: 0,
+        ticks: 0,
+        updates: 0,
+        holds: 0,
+        lines: 0,
+        last: None,
+    };
+    let fail = |error: ApiError, line: u64, progress: &NdjsonProgress| -> Response {
+        let message = format!(
+            "line {line}: {}; {} line(s) before it ({} transitions) were applied and stay applied",
+            error.message, progress.lines, progress.accepted
+        );
+        let body = NdjsonErrorBody {
+            error: NdjsonErrorDetail {
+                code: error.code,
+                message,
+                field: error.field,
+                line,
+                applied_lines: progress.lines,
+                applied_transitions: progress.accepted,
+            },
+        };
+        (error.status, axum::Json(body)).into_response()
+    };
+    loop {
+        let chunk = match stream.next().await {
+            Some(Ok(chunk)) => chunk,
+            Some(Err(error)) => {
+                let error = ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    "bad_body",
+                    format!("reading the request body failed: {error}"),
+                );
+                return fail(error, line_no + 1, &progress);
+            }
+            None => break,
+        };
+        let scan_from = buffer.len();
+        buffer.extend_from_slice(&chunk);
+        let mut start = 0;
+        let mut search = scan_from;
+        while let Some(offset) = buffer[search..].iter().position(|&b| b == b'\n') {
+            let end = search + offset;
+            line_no += 1;
+            let line = &buffer[start..end];
+            if line.len() > limit {
+                return fail(line_too_long(limit), line_no, &progress);
+            }
+            if let Err(error) = apply_line(&state, &handle, line, &mut progress).await {
+                return fail(error, line_no, &progress);
+            }
+            start = end + 1;
+            search = start;
+        }
+        buffer.drain(..start);
+        if buffer.len() > limit {
+            return fail(line_too_long(limit), line_no + 1, &progress);
+        }
+    }
+    if !buffer.is_empty() {
+        line_no += 1;
+        if let Err(error) = apply_line(&state, &handle, &buffer, &mut progress).await {
+            return fail(error, line_no, &progress);
+        }
+    }
+    let schedule = match progress.last {
+        Some(outcome) => outcome.schedule,
+        None => handle.schedule(),
+    };
+    Json(NdjsonOutcome {
+        accepted: progress.accepted,
+        step: schedule.step,
+        ticks: progress.ticks,
+        updates: progress.updates,
+        holds: progress.holds,
+        lines: progress.lines,
+        schedule,
+    })
+    .into_response()
+}
+
+fn line_too_long(limit: usize) -> ApiError {
+    ApiError::new(
+        StatusCode::PAYLOAD_TOO_LARGE,
+        "line_too_large",
+        format!("NDJSON line longer than `limits.max_body_bytes` ({limit} bytes)"),
+    )
+}
+
+/// Parse one NDJSON line (a batch, or one transition) and apply it. Blank lines are skipped.
+async fn apply_line(
+    state: &AppState,
+    handle: &Arc<SessionHandle>,
+    line: &[u8],
+    progress: &mut NdjsonProgress,
+) -> Result<(), ApiError> {
+    let line = line.strip_suffix(b"\r").unwrap_or(line);
+    if line.iter().all(u8::is_ascii_whitespace) {
+        return Ok(());
+    }
+    let outcome = if line.len() > BLOCKING_THRESHOLD_BYTES {
+        let handle = handle.clone();
+        let line = line.to_vec();
+        run_blocking(move || Ok(handle.ingest(line_batch(&line)?)?)).await?
+    } else {
+        handle.ingest(line_batch(line)?)?
+    };
+    record(state, handle.id(), &outcome);
+    progress.accepted += outcome.accepted;
+    progress.ticks += outcome.ticks;
+    progress.updates += outcome.updates;
+    progress.holds += outcome.holds;
+    progress.lines += 1;
+    progress.last = Some(outcome);
+    Ok(())
+}
+
+/// A line is a columnar batch when its `r` is an array; otherwise it is one transition
+/// (`{t?, s, a, r, s_next}` or the vector form), turned into a batch of one by wrapping every
+/// value in a one-element array, so both forms go through the same validation.
+pub(crate) fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
+    let value: Value = parse_json(line)?;
+    let Value::Object(object) = value else {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_json",
+            "an NDJSON line must be a JSON object (a batch or one transition)",
+        ));
+    };
+    if matches!(object.get("r"), Some(Value::Array(_))) {
+        return from_value(Value::Object(object));
+    }
+    let wrapped = object
+        .into_iter()
+        .map(|(key, value)| (key, Value::Array(vec![value])))
+        .collect();
+    from_value(Value::Object(wrapped))
+}
+
+/// Record a Q snapshot: `{t?, q: [[..]]}` (B×A) or `{t?, candidates: [[..]]}` (ragged).
+#[utoipa::path(post, path = "/v1/sessions/{id}/q-snapshots", tag = "sessions",
+    params(("id" = String, Path, description = "session id")),
+    request_body(content = Object, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`", content_type = "application/json"),
+    responses(
+        (status = 200, description = "`{gap, kink, schedule}`", body = Object),
+        (status = 400, description = "malformed JSON"),
+        (status = 404, description = "unknown session"),
+        (status = 409, description = "a step below the session's step"),
+        (status = 415, description = "not `application/json`"),
+        (status = 422, description = "invalid snapshot"),
+    ))]
+pub async fn post_q_snapshot(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    request: Request,
+) -> Result<Json<SnapshotOutcome>, ApiError> {
+    let handle = state.sessions.get(&id)?;
+    body_kind(&request, false)?;
+    let bytes = read_body(request).await?;
+    let snapshot: QSnapshot = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
+        run_blocking(move || parse_json(&bytes)).await?
+    } else {
+        parse_json(&bytes)?
+    };
+    let outcome = handle.q_snapshot(snapshot)?;
+    state.metrics.record_schedule(&id, &outcome.schedule);
+    if state.sessions.get(&id).is_err() {
+        state.metrics.remove_session(&id);
+    }
+    Ok(Json(outcome))
+}
