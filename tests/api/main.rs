@@ -1,0 +1,12 @@
+//! Real-socket integration tests of the session API (SPEC §1.6): every test starts the real
+//! server on a random loopback port (`spawn_app`) and talks HTTP to it.
+
+#[path = "../common/mod.rs"]
+mod common;
+
+mod helpers;
+mod ingest;
+mod proto;
+mod proxies;
+mod sessions;
+mod streams;

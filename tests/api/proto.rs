@@ -1,0 +1,388 @@
+//! `proto/htsched.proto` stays in step with the JSON API: real responses and domain values are
+//! serialised and their keys compared with the proto messages' fields, recursively. No protoc:
+//! the .proto text is parsed here (messages, fields, `optional`, `repeated`, `map`).
+
+use std::collections::BTreeMap;
+
+use htsched::certify::output::*;
+use serde_json::{json, Value};
+
+use crate::helpers::*;
+
+#[derive(Debug, Clone)]
+struct Field {
+    type_name: String,
+    optional: bool,
+    repeated: bool,
+    map: bool,
+}
+
+type Schema = BTreeMap<String, BTreeMap<String, Field>>;
+
+/// Parse the messages of a proto3 file: `message Name { [optional|repeated] type name = N; … }`
+/// and `map<K, V> name = N;`. Nested messages, oneofs and enums are not used by our schema and
+/// are refused so the parser never silently misreads one.
+fn parse_proto(text: &str) -> Schema {
+    let stripped: String = text
+        .lines()
+        .map(|line| line.split("//").next().unwrap_or(""))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let mut schema = Schema::new();
+    let mut rest = stripped.as_str();
+    while let Some(start) = rest.find("message ") {
+        rest = &rest[start + "message ".len()..];
+        let open = rest.find('{').expect("message body");
+        let name = rest[..open].trim().to_owned();
+        let close = rest.find('}').expect("message end");
+        let body = &rest[open + 1..close];
+        assert!(
+            !body.contains('{'),
+            "nested blocks are not supported (in {name})"
+        );
+        let mut fields = BTreeMap::new();
+        for statement in body.split(';').map(str::trim).filter(|s| !s.is_empty()) {
+            let (declaration, _number) = statement.split_once('=').expect("field number");
+            let tokens: Vec<&str> = declaration.split_whitespace().collect();
+            let (field, name_token) = if declaration.trim_start().starts_with("map<") {
+                let ty = declaration
+                    [declaration.find('<').expect("<")..declaration.find('>').expect(">") + 1]
+                    .to_owned();
+                let field_name = declaration[declaration.find('>').expect(">") + 1..].trim();
+                (
+                    Field {
+                        type_name: ty,
+                        optional: false,
+                        repeated: false,
+                        map: true,
+                    },
+                    field_name,
+                )
+            } else {
+                match tokens.as_slice() {
+                    ["optional", ty, n] => (
+                        Field {
+                            type_name: (*ty).into(),
+                            optional: true,
+                            repeated: false,
+                            map: false,
+                        },
+                        *n,
+                    ),
+                    ["repeated", ty, n] => (
+                        Field {
+                            type_name: (*ty).into(),
+                            optional: false,
+                            repeated: true,
+                            map: false,
+                        },
+                        *n,
+                    ),
+                    [ty, n] => (
+                        Field {
+                            type_name: (*ty).into(),
+                            optional: false,
+                            repeated: false,
+                            map: false,
+                        },
+                        *n,
+                    ),
+                    other => panic!("cannot parse field `{other:?}` in {name}"),
+                }
+            };
+            assert!(
+                fields.insert(name_token.to_owned(), field).is_none(),
+                "duplicate field in {name}"
+            );
+        }
+        schema.insert(name, fields);
+        rest = &rest[close + 1..];
+    }
+    schema
+}
+
+fn schema() -> Schema {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/htsched.proto"))
+        .expect("proto/htsched.proto");
+    parse_proto(&text)
+}
+
+/// Messages whose JSON form is not an object (bare arrays, free-form values).
+const OPAQUE: [&str; 3] = ["Row", "Matrix", "Any"];
+
+/// Check `value` against message `message`: its keys are fields of the message, every field that
+/// is neither `optional`, `repeated` nor a map is present, null only where `optional`; with
+/// `strict` the key set must equal the field set. Recurses into message-typed fields.
+fn check(schema: &Schema, message: &str, value: &Value, strict: bool, at: &str) {
+    let fields = schema
+        .get(message)
+        .unwrap_or_else(|| panic!("{at}: no message {message} in the proto"));
+    let object = value
+        .as_object()
+        .unwrap_or_else(|| panic!("{at}: {message} should be a JSON object, got {value}"));
+    for key in object.keys() {
+        assert!(
+            fields.contains_key(key),
+            "{at}: JSON key `{key}` is not a field of {message}"
+        );
+    }
+    for (name, field) in fields {
+        let path = format!("{at}.{name}");
+        let Some(inner) = object.get(name) else {
+            assert!(
+                !strict,
+                "{path}: field of {message} missing in the JSON (strict)"
+            );
+            assert!(
+                field.optional || field.repeated || field.map,
+                "{path}: required field of {message} missing"
+            );
+            continue;
+        };
+        if inner.is_null() {
+            assert!(
+                field.optional || field.repeated,
+                "{path}: null in a non-optional field"
+            );
+            continue;
+        }
+        if field.map
+            || OPAQUE.contains(&field.type_name.as_str())
+            || !schema.contains_key(&field.type_name)
+        {
+            continue;
+        }
+        if field.repeated {
+            let items = inner
+                .as_array()
+                .unwrap_or_else(|| panic!("{path}: repeated field should be an array"));
+            for (i, item) in items.iter().enumerate() {
+                check(
+                    schema,
+                    &field.type_name,
+                    item,
+                    strict,
+                    &format!("{path}[{i}]"),
+                );
+            }
+        } else {
+            check(schema, &field.type_name, inner, strict, &path);
+        }
+    }
+}
+
+#[test]
+fn the_proto_parser_reads_fields_and_their_labels() {
+    let schema = parse_proto(
+        "// c\nmessage A { optional uint64 x = 1; repeated Row y = 2; // note\n map<string, string> z = 3; B b = 4; }\nmessage B {}",
+    );
+    let a = &schema["A"];
+    assert!(a["x"].optional && !a["x"].repeated);
+    assert!(a["y"].repeated && a["y"].type_name == "Row");
+    assert!(a["z"].map);
+    assert_eq!(a["b"].type_name, "B");
+    assert!(schema["B"].is_empty());
+}
+
+#[test]
+#[should_panic(expected = "is not a field of")]
+fn a_json_key_missing_from_the_proto_is_caught() {
+    let schema = parse_proto("message A { double x = 1; }");
+    check(&schema, "A", &json!({"x": 1.0, "y": 2}), false, "A");
+}
+
+#[test]
+#[should_panic(expected = "required field")]
+fn a_proto_field_missing_from_the_json_is_caught() {
+    let schema = parse_proto("message A { double x = 1; double y = 2; }");
+    check(&schema, "A", &json!({"x": 1.0}), false, "A");
+}
+
+#[tokio::test]
+async fn every_session_response_matches_its_proto_message() {
+    let schema = schema();
+    let app = spawn_app().await;
+    let created = app.create(json!({"id": "p-1", "config": {"w1": 100, "w2": 100, "h": 50, "min_samples": 2}, "labels": {"a": "b"}})).await;
+    check(&schema, "CreateSessionResponse", &created, false, "create");
+    // The resolved config carries every SessionConfig field.
+    check(&schema, "SessionConfig", &created["config"], true, "config");
+
+    let batch = batch_json(&cycle_stream(4, 450, |t| t as f64 * 1e-3));
+    check(&schema, "TransitionBatch", &batch, false, "batch");
+    let (status, ingest) = app.post_json("/v1/sessions/p-1/transitions", &batch).await;
+    assert_eq!(status, 200, "{ingest}");
+    check(&schema, "IngestResponse", &ingest, false, "ingest");
+    let snapshot = json!({"t": 460, "q": [[1.0, 0.5], [0.2, 0.1]]});
+    check(&schema, "QSnapshot", &snapshot, false, "snapshot");
+    let (status, snap) = app
+        .post_json("/v1/sessions/p-1/q-snapshots", &snapshot)
+        .await;
+    assert_eq!(status, 200, "{snap}");
+    check(
+        &schema,
+        "SnapshotResponse",
+        &snap,
+        false,
+        "snapshot response",
+    );
+    app.ingest("p-1", &cycle_stream(4, 500, |_| 0.0)[460..])
+        .await;
+
+    let schedule = app.schedule("p-1").await;
+    check(&schema, "Schedule", &schedule, true, "schedule");
+    let (_, history) = app.get_json("/v1/sessions/p-1/history").await;
+    check(&schema, "HistoryResponse", &history, false, "history");
+    let entries = history["entries"].as_array().expect("entries");
+    assert!(entries.len() >= 10);
+    for entry in entries {
+        check(&schema, "HistoryEntry", entry, true, "history entry");
+    }
+    let (_, detail) = app.get_json("/v1/sessions/p-1").await;
+    check(&schema, "SessionDetail", &detail, true, "detail");
+    let (_, list) = app.get_json("/v1/sessions").await;
+    check(&schema, "SessionList", &list, true, "list");
+
+    let (status, error) = app
+        .post_json(
+            "/v1/sessions/p-1/transitions",
+            &json!({"r": [1.0], "s": [-1]}),
+        )
+        .await;
+    assert!(status >= 400);
+    check(&schema, "ErrorBody", &error, false, "error");
+    let (status, error) = app
+        .post_raw(
+            "/v1/sessions/p-1/transitions",
+            "application/x-ndjson",
+            b"{\"r\": \"x\"}\n".to_vec(),
+        )
+        .await;
+    assert!(status >= 400);
+    check(&schema, "ErrorBody", &error, true, "NDJSON error");
+}
+
+#[test]
+fn the_session_config_input_has_the_same_fields_as_the_resolved_config() {
+    let schema = schema();
+    let input =
+        serde_json::to_value(htsched::online::SessionConfigInput::default()).expect("serialises");
+    check(&schema, "SessionConfig", &input, true, "config input");
+}
+
+fn full_certificate() -> Certificate {
+    let interval = IntervalReport {
+        tau0: 0.0,
+        tau1: 1.0,
+        pl: 1.0,
+        curv: 2.0,
+        phi: 0.5,
+        theorem_bound: 9.0,
+        resolvent_bound: 3.0,
+        speed_integral: 1.5,
+        true_drift: 1.0,
+    };
+    Certificate {
+        meta: Meta {
+            input_sha256: "00".into(),
+            engine_version: "0".into(),
+            wall_ms: 1.0,
+            max_bellman_residual: 1e-12,
+            w1: "exact".into(),
+            lipschitz_scale: 1.0,
+            gamma: 0.9,
+            n_states: 2,
+            n_actions: 2,
+        },
+        summary: Summary {
+            pl: 1.0,
+            curv: 2.0,
+            phi: 0.5,
+            theorem_bound: 9.0,
+            resolvent_bound: 3.0,
+            speed_integral: 1.5,
+            true_drift: 1.0,
+            n_kinks: 1,
+            regular_fraction: 0.9,
+        },
+        points: vec![PointReport {
+            tau: 0.0,
+            gap: 0.1,
+            speed: 1.0,
+            speed_bound_resolvent: 2.0,
+            speed_bound_lemma: 3.0,
+            curvature: 0.1,
+            regular: true,
+        }],
+        kinks: vec![KinkReport {
+            tau: 0.5,
+            states: vec![1],
+            from_action: 0,
+            to_action: 1,
+            phi: 0.2,
+        }],
+        regular_intervals: vec![[0.0, 0.4]],
+        segments: vec![interval.clone()],
+        prefixes: vec![interval],
+        tubes: vec![TubeReport {
+            origin: 0.0,
+            epsilon: 0.1,
+            order: "first".into(),
+            lower: 0.0,
+            upper: 0.2,
+            coverage: 1.0,
+            efficiency: 0.8,
+        }],
+        gap_safe: vec![GapSafeReport {
+            origin: 0.0,
+            epsilon: 0.1,
+            certified: Some([0.0, 0.1]),
+            verified: None,
+        }],
+        ellipsoid: Some(EllipsoidReport {
+            at_tau: 0.0,
+            names: vec!["x".into()],
+            g: vec![vec![1.0]],
+            eigenvalues: vec![1.0],
+            axes: vec![vec![1.0]],
+            radii: vec![0.1],
+            trace_hutchinson: 1.0,
+        }),
+        cone: Some(ConeReport {
+            active: vec![ActiveConstraint {
+                state: 0,
+                best: 0,
+                second: 1,
+                normal: vec![1.0],
+            }],
+            feasible: vec![DirectionFeasibility {
+                direction: "x".into(),
+                ok: true,
+            }],
+        }),
+        q: Some(vec![vec![vec![0.0, 1.0]]]),
+    }
+}
+
+#[test]
+fn a_full_certificate_matches_its_proto_message() {
+    let schema = schema();
+    let value = serde_json::to_value(full_certificate()).expect("serialises");
+    check(&schema, "Certificate", &value, true, "certificate");
+}
+
+#[test]
+fn a_certificate_request_matches_its_proto_message() {
+    let schema = schema();
+    let input = json!({
+        "gamma": 0.9, "n_states": 2, "n_actions": 1, "metric": "ring",
+        "path": {"kind": "knots", "interpolation": "smoothstep", "knots": [
+            {"tau": 0.0, "rewards": [[0.0], [1.0]], "transitions": [[[1.0, 0.0]], [[0.0, 1.0]]]},
+            {"tau": 1.0, "rewards": [[1.0], [0.0]], "transitions": [[[1.0, 0.0]], [[0.0, 1.0]]]}]},
+        "options": {"grid": 4, "tube_epsilons": [0.1], "include_q": true, "directions": [
+            {"name": "d", "at_tau": 0.5, "d_rewards": [[1.0], [0.0]], "d_transitions": [[[0.0, 0.0]], [[0.0, 0.0]]]}]}
+    });
+    let parsed: htsched::certify::input::PathInput =
+        serde_json::from_value(input).expect("a valid input");
+    let value = serde_json::to_value(parsed).expect("serialises");
+    check(&schema, "PathInput", &value, true, "path input");
+}

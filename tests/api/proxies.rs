@@ -1,0 +1,233 @@
+//! The schedule reacts to the stream as SPEC §1.3–1.4 say, checked number by number against an
+//! independent computation of the raw proxy and the schedule formulas.
+
+use serde_json::{json, Value};
+
+use crate::helpers::*;
+
+const W1: u64 = 200;
+const H: u64 = 50;
+
+fn small_config(preset: &str) -> Value {
+    json!({"preset": preset, "w1": W1, "w2": 100, "h": H, "min_samples": 8, "minibatch": 0})
+}
+
+/// Feed `stream` in batches of 500 and return (resolved config, history).
+async fn run(app: &TestApp, config: Value, stream: &[Transition]) -> (Value, Vec<Value>) {
+    let created = app.create(json!({"config": config})).await;
+    let id = created["id"].as_str().expect("id").to_owned();
+    for chunk in stream.chunks(500) {
+        app.ingest(&id, chunk).await;
+    }
+    (created["config"].clone(), app.history(&id).await)
+}
+
+/// Check every history entry against the SPEC: raw Δr against the reference, PL = Δr + L_s·ΔP,
+/// the EMA recursion of the smoothed proxies (normalize = none), and the schedule formulas at
+/// each applied tick, held ticks keeping the previous values.
+fn check_history(config: &Value, stream: &[Transition], history: &[Value]) {
+    assert!(!history.is_empty(), "no ticks recorded");
+    let beta = f(&config["ema_beta"]);
+    let ls = f(&config["lipschitz_scale"]);
+    let (mut pl, mut curv) = (0.0, 0.0);
+    let mut previous: Option<&Value> = None;
+    for entry in history {
+        let tick = entry["tick"].as_u64().expect("tick");
+        assert_eq!(tick % H, 0, "ticks are multiples of h");
+        let raw = &entry["proxies"]["raw"];
+        let expected = reference_dr(stream, tick, W1, 8);
+        match expected {
+            None => assert!(raw["dr"].is_null(), "tick {tick}: dr should be undefined"),
+            Some(dr) => {
+                assert!(
+                    close(f(&raw["dr"]), dr, 1e-9),
+                    "tick {tick}: dr {} vs reference {dr}",
+                    raw["dr"]
+                );
+                let expect_pl = f(&raw["dr"]) + ls * f(&raw["dp"]);
+                assert!(close(f(&raw["pl"]), expect_pl, 1e-12), "tick {tick}: pl");
+                pl = beta * pl + (1.0 - beta) * f(&raw["pl"]);
+            }
+        }
+        if !raw["curv"].is_null() {
+            curv = beta * curv + (1.0 - beta) * f(&raw["curv"]);
+        }
+        let smoothed = &entry["proxies"]["smoothed"];
+        let clip = f(&config["clip_max"]);
+        assert!(
+            close(f(&smoothed["pl"]), pl.min(clip), 1e-9),
+            "tick {tick}: smoothed pl {} vs {pl}",
+            smoothed["pl"]
+        );
+        assert!(
+            close(f(&smoothed["curv"]), curv.min(clip), 1e-9),
+            "tick {tick}: smoothed curv {} vs {curv}",
+            smoothed["curv"]
+        );
+        if entry["applied"].as_bool().expect("applied") {
+            let (spl, scurv) = (f(&smoothed["pl"]), f(&smoothed["curv"]));
+            assert!(
+                close(f(&entry["eta"]), expected_eta(config, spl, scurv), 1e-12),
+                "tick {tick}: eta"
+            );
+            assert!(
+                close(
+                    f(&entry["lambda"]),
+                    expected_lambda(config, spl, scurv),
+                    1e-12
+                ),
+                "tick {tick}: lambda"
+            );
+            assert_eq!(
+                f(&entry["budget"]),
+                expected_budget(config, spl, scurv),
+                "tick {tick}: budget"
+            );
+        } else if let Some(previous) = previous {
+            for param in ["eta", "nu", "lambda", "depth", "budget", "version"] {
+                assert_eq!(
+                    entry[param], previous[param],
+                    "tick {tick}: a held tick keeps {param}"
+                );
+            }
+        }
+        previous = Some(entry);
+    }
+}
+
+#[tokio::test]
+async fn a_reward_drift_makes_eta_fall_and_lambda_rise_by_the_formula() {
+    let app = spawn_app().await;
+    // Reward grows by 1e-3 per step: every key's window means differ by exactly 1e-3·w1 = 0.2.
+    let stream = cycle_stream(4, 2000, |t| 1e-3 * t as f64);
+    let (config, history) = run(&app, small_config("paper"), &stream).await;
+    check_history(&config, &stream, &history);
+    let last = history.last().expect("ticks");
+    assert!(close(f(&last["proxies"]["raw"]["dr"]), 0.2, 1e-9));
+    assert!(
+        f(&last["proxies"]["raw"]["dp"]).abs() < 1e-12,
+        "next states never change"
+    );
+    let defined = history
+        .iter()
+        .filter(|e| !e["proxies"]["raw"]["pl"].is_null())
+        .count();
+    let smoothed = 0.2 * (1.0 - 0.9f64.powi(defined as i32));
+    assert!(close(f(&last["proxies"]["smoothed"]["pl"]), smoothed, 1e-9));
+    let eta0 = f(&config["eta0"]);
+    let lambda0 = f(&config["lambda0"]);
+    // η ≈ η0/1.19 and λ ≈ 1.19·λ0, at most one hysteresis step (0.05) behind the smoothed PL.
+    assert!(
+        f(&last["eta"]) < eta0 / 1.14,
+        "eta {} did not fall",
+        last["eta"]
+    );
+    assert!(
+        f(&last["lambda"]) > lambda0 * 1.14,
+        "lambda {} did not rise",
+        last["lambda"]
+    );
+    assert!(last["version"].as_u64().expect("version") >= 2);
+}
+
+#[tokio::test]
+async fn an_oscillating_drift_raises_curvature_and_the_budget() {
+    let app = spawn_app().await;
+    let stream = cycle_stream(4, 4000, |t| {
+        (2.0 * std::f64::consts::PI * t as f64 / 800.0).sin()
+    });
+    let (config, history) = run(&app, small_config("paper"), &stream).await;
+    check_history(&config, &stream, &history);
+    let max_curv = history
+        .iter()
+        .filter_map(|e| e["proxies"]["raw"]["curv"].as_f64())
+        .fold(0.0, f64::max);
+    assert!(max_curv > 0.3, "raw curvature peaks at {max_curv}");
+    let last = history.last().expect("ticks");
+    assert!(
+        f(&last["proxies"]["smoothed"]["curv"]) > 0.1,
+        "smoothed curv {}",
+        last["proxies"]["smoothed"]["curv"]
+    );
+    assert!(
+        f(&last["budget"]) > f(&config["budget0"]) * 1.1,
+        "budget {}",
+        last["budget"]
+    );
+}
+
+#[tokio::test]
+async fn q_snapshots_with_small_gaps_make_nu_fall_and_depth_rise() {
+    let app = spawn_app().await;
+    let created = app.create(json!({"config": small_config("paper")})).await;
+    let id = created["id"].as_str().expect("id").to_owned();
+    let config = created["config"].clone();
+    let stream = cycle_stream(4, 1000, |_| 0.0);
+    // One snapshot per period, gap 0.001 on its closest state (below ε_gap = 0.01).
+    for (k, chunk) in stream.chunks(H as usize).enumerate() {
+        let t = k as u64 * H + 1;
+        let snapshot = json!({"t": t, "q": [[1.0, 0.999, 0.0], [2.0, 1.0, 0.5]]});
+        let (status, body) = app
+            .post_json(&format!("/v1/sessions/{id}/q-snapshots"), &snapshot)
+            .await;
+        assert_eq!(status, 200, "{body}");
+        assert!(close(f(&body["gap"]), 0.001, 1e-9), "gap {}", body["gap"]);
+        assert_eq!(body["kink"], true);
+        app.ingest(&id, chunk).await;
+    }
+    let history = app.history(&id).await;
+    assert_eq!(history.len(), 20);
+    let mut kink = 0.0;
+    for entry in &history {
+        assert!(close(f(&entry["proxies"]["raw"]["gap"]), 0.001, 1e-9));
+        assert_eq!(f(&entry["proxies"]["raw"]["kink"]), 1.0);
+        kink = 0.9 * kink + 0.1;
+        assert!(close(f(&entry["proxies"]["smoothed"]["kink"]), kink, 1e-9));
+        if entry["applied"] == true {
+            let s = &entry["proxies"]["smoothed"];
+            let k = f(&s["kink"]);
+            assert!(
+                close(f(&entry["nu"]), expected_nu(&config, k, Some(0.001)), 1e-12),
+                "nu at {}",
+                entry["tick"]
+            );
+            let depth = expected_depth(&config, f(&s["pl"]), f(&s["curv"]), k, Some(0.001));
+            assert_eq!(f(&entry["depth"]), depth, "depth at {}", entry["tick"]);
+        }
+    }
+    let schedule = app.schedule(&id).await;
+    // Kink̃ ≈ 0.88: ν = ν0/(1 + 0.88·(1 + 0.01/0.001)) ≈ ν0/10.7, D = min(32, 8+1+1+0.05·0.88·1000).
+    assert!(
+        f(&schedule["nu"]) < f(&config["nu0"]) / 8.0,
+        "nu {}",
+        schedule["nu"]
+    );
+    assert_eq!(f(&schedule["depth"]), f(&config["depth_max"]));
+    assert!(close(f(&schedule["proxies"]["raw"]["gap"]), 0.001, 1e-9));
+}
+
+#[tokio::test]
+async fn a_stationary_stream_stays_at_the_base_schedule_under_robust() {
+    let app = spawn_app().await;
+    let stream = noisy_stream(4, 2, 4000, 7, 0.0);
+    let config = json!({"preset": "robust", "w1": W1, "w2": 100, "h": H, "min_samples": 8});
+    let (config, history) = run(&app, config, &stream).await;
+    let last = history.last().expect("ticks");
+    let hysteresis = f(&config["hysteresis"]);
+    assert!(
+        last["version"].as_u64().expect("version") <= 1,
+        "version {}",
+        last["version"]
+    );
+    for proxy in ["pl", "curv", "kink"] {
+        let value = f(&last["proxies"]["smoothed"][proxy]);
+        assert!(value < 2.0 * hysteresis, "smoothed {proxy} = {value}");
+    }
+    let eta0 = f(&config["eta0"]);
+    assert!(
+        f(&last["eta"]) > eta0 / (1.0 + 4.0 * hysteresis),
+        "eta {}",
+        last["eta"]
+    );
+    assert_eq!(last["regime"], "stationary");
+}
