@@ -103,8 +103,9 @@ fn assert_error(status: u16, body: &Value, expected: u16, field: Option<&str>, w
         let got = error["field"]
             .as_str()
             .unwrap_or_else(|| panic!("{what}: no field in {body}"));
+        // `a|b`: either column may be the one named (e.g. the two of a length mismatch).
         assert!(
-            got.contains(field),
+            field.split('|').any(|f| got.contains(f)),
             "{what}: field `{got}` should name `{field}`"
         );
     }
@@ -140,14 +141,14 @@ async fn every_bad_batch_is_refused_precisely_and_leaves_the_session_unchanged()
             "application/json",
             raw(r#"{"t":[301,302],"s":[0,1],"a":[0,0],"r":[0.5],"s_next":[1,2]}"#),
             422,
-            Some("r"),
+            Some("r|s"),
         ),
         (
             "mismatched t",
             "application/json",
             raw(r#"{"t":[301],"s":[0,1],"a":[0,0],"r":[0.5,0.1],"s_next":[1,2]}"#),
             422,
-            Some("t"),
+            Some("t|s"),
         ),
         (
             "negative state id",
@@ -157,11 +158,13 @@ async fn every_bad_batch_is_refused_precisely_and_leaves_the_session_unchanged()
             Some("s[1]"),
         ),
         (
-            "decreasing steps",
+            // Within one batch a decrease is a malformed batch (422); below the session's step
+            // it is a conflict with what was already applied (409).
+            "decreasing steps within the batch",
             "application/json",
             raw(r#"{"t":[310,305],"s":[0,1],"a":[0,0],"r":[0.5,0.1],"s_next":[1,2]}"#),
-            409,
-            Some("t"),
+            422,
+            Some("t[1]"),
         ),
         (
             "a step below the session's",

@@ -262,11 +262,17 @@ async fn every_session_response_matches_its_proto_message() {
 }
 
 #[test]
-fn the_session_config_input_has_the_same_fields_as_the_resolved_config() {
+fn every_resolved_config_field_is_accepted_back_as_input() {
     let schema = schema();
-    let input =
-        serde_json::to_value(htsched::online::SessionConfigInput::default()).expect("serialises");
+    let resolved =
+        htsched::online::SessionConfig::resolve(&Default::default()).expect("defaults are valid");
+    let resolved = serde_json::to_value(resolved).expect("serialises");
+    check(&schema, "SessionConfig", &resolved, true, "resolved config");
+    let input: htsched::online::SessionConfigInput =
+        serde_json::from_value(resolved.clone()).expect("the resolved config is a valid input");
+    let input = serde_json::to_value(input).expect("serialises");
     check(&schema, "SessionConfig", &input, true, "config input");
+    assert_eq!(input, resolved);
 }
 
 fn full_certificate() -> Certificate {

@@ -108,11 +108,13 @@ async fn a_reward_drift_makes_eta_fall_and_lambda_rise_by_the_formula() {
         f(&last["proxies"]["raw"]["dp"]).abs() < 1e-12,
         "next states never change"
     );
-    let defined = history
+    // The EMA of the reference Δr over the ticks (the first defined ticks see a partly filled
+    // old window, so their Δr is not yet 0.2).
+    let smoothed = history
         .iter()
-        .filter(|e| !e["proxies"]["raw"]["pl"].is_null())
-        .count();
-    let smoothed = 0.2 * (1.0 - 0.9f64.powi(defined as i32));
+        .filter_map(|e| reference_dr(&stream, e["tick"].as_u64().expect("tick"), W1, 8))
+        .fold(0.0, |x, dr| 0.9 * x + 0.1 * dr);
+    assert!(smoothed > 0.18, "smoothed reference {smoothed}");
     assert!(close(f(&last["proxies"]["smoothed"]["pl"]), smoothed, 1e-9));
     let eta0 = f(&config["eta0"]);
     let lambda0 = f(&config["lambda0"]);
@@ -163,15 +165,16 @@ async fn q_snapshots_with_small_gaps_make_nu_fall_and_depth_rise() {
     let id = created["id"].as_str().expect("id").to_owned();
     let config = created["config"].clone();
     let stream = cycle_stream(4, 1000, |_| 0.0);
-    // One snapshot per period, gap 0.001 on its closest state (below ε_gap = 0.01).
+    // One snapshot per period, gap 0.003 on its closest state (below ε_gap = 0.01; above δ, and
+    // chosen so that no D lands on a rounding boundary).
     for (k, chunk) in stream.chunks(H as usize).enumerate() {
         let t = k as u64 * H + 1;
-        let snapshot = json!({"t": t, "q": [[1.0, 0.999, 0.0], [2.0, 1.0, 0.5]]});
+        let snapshot = json!({"t": t, "q": [[1.0, 0.997, 0.0], [2.0, 1.0, 0.5]]});
         let (status, body) = app
             .post_json(&format!("/v1/sessions/{id}/q-snapshots"), &snapshot)
             .await;
         assert_eq!(status, 200, "{body}");
-        assert!(close(f(&body["gap"]), 0.001, 1e-9), "gap {}", body["gap"]);
+        assert!(close(f(&body["gap"]), 0.003, 1e-9), "gap {}", body["gap"]);
         assert_eq!(body["kink"], true);
         app.ingest(&id, chunk).await;
     }
@@ -179,7 +182,8 @@ async fn q_snapshots_with_small_gaps_make_nu_fall_and_depth_rise() {
     assert_eq!(history.len(), 20);
     let mut kink = 0.0;
     for entry in &history {
-        assert!(close(f(&entry["proxies"]["raw"]["gap"]), 0.001, 1e-9));
+        let gap = f(&entry["proxies"]["raw"]["gap"]);
+        assert!(close(gap, 0.003, 1e-9));
         assert_eq!(f(&entry["proxies"]["raw"]["kink"]), 1.0);
         kink = 0.9 * kink + 0.1;
         assert!(close(f(&entry["proxies"]["smoothed"]["kink"]), kink, 1e-9));
@@ -187,23 +191,24 @@ async fn q_snapshots_with_small_gaps_make_nu_fall_and_depth_rise() {
             let s = &entry["proxies"]["smoothed"];
             let k = f(&s["kink"]);
             assert!(
-                close(f(&entry["nu"]), expected_nu(&config, k, Some(0.001)), 1e-12),
+                close(f(&entry["nu"]), expected_nu(&config, k, Some(gap)), 1e-12),
                 "nu at {}",
                 entry["tick"]
             );
-            let depth = expected_depth(&config, f(&s["pl"]), f(&s["curv"]), k, Some(0.001));
+            let depth = expected_depth(&config, f(&s["pl"]), f(&s["curv"]), k, Some(gap));
             assert_eq!(f(&entry["depth"]), depth, "depth at {}", entry["tick"]);
         }
     }
     let schedule = app.schedule(&id).await;
-    // Kink̃ ≈ 0.88: ν = ν0/(1 + 0.88·(1 + 0.01/0.001)) ≈ ν0/10.7, D = min(32, 8+1+1+0.05·0.88·1000).
+    // Kink̃ ≈ 0.88 (at most one hysteresis step behind): ν = ν0/(1 + Kink̃·(1 + 0.01/0.003))
+    // ≈ ν0/4.8 and D = round(8 + 1 + 1 + 0.05·Kink̃/0.003) ≈ 25.
     assert!(
-        f(&schedule["nu"]) < f(&config["nu0"]) / 8.0,
+        f(&schedule["nu"]) < f(&config["nu0"]) / 4.0,
         "nu {}",
         schedule["nu"]
     );
-    assert_eq!(f(&schedule["depth"]), f(&config["depth_max"]));
-    assert!(close(f(&schedule["proxies"]["raw"]["gap"]), 0.001, 1e-9));
+    assert!(f(&schedule["depth"]) >= 23.0, "depth {}", schedule["depth"]);
+    assert!(close(f(&schedule["proxies"]["raw"]["gap"]), 0.003, 1e-9));
 }
 
 #[tokio::test]
@@ -213,6 +218,12 @@ async fn a_stationary_stream_stays_at_the_base_schedule_under_robust() {
     let config = json!({"preset": "robust", "w1": W1, "w2": 100, "h": H, "min_samples": 8});
     let (config, history) = run(&app, config, &stream).await;
     let last = history.last().expect("ticks");
+    for e in &history {
+        eprintln!(
+            "{} {} v{} raw {} sm {}",
+            e["tick"], e["applied"], e["version"], e["proxies"]["raw"], e["proxies"]["smoothed"]
+        );
+    }
     let hysteresis = f(&config["hysteresis"]);
     assert!(
         last["version"].as_u64().expect("version") <= 1,

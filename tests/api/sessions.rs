@@ -200,13 +200,19 @@ async fn history_csv_has_a_flat_header_and_one_parsable_row_per_tick() {
             row[col("tick")].parse::<u64>().expect("tick"),
             entry["tick"].as_u64().expect("tick")
         );
-        assert_eq!(
+        // serde_json (without `float_roundtrip`) may parse 1 ulp off; Rust's parser is exact.
+        assert!(close(
             row[col("eta")].parse::<f64>().expect("eta"),
-            f(&entry["eta"])
-        );
+            f(&entry["eta"]),
+            1e-15
+        ));
         match entry["proxies"]["raw"]["pl"].as_f64() {
             None => assert_eq!(row[col("raw_pl")], "", "null is an empty cell"),
-            Some(pl) => assert_eq!(row[col("raw_pl")].parse::<f64>().expect("pl"), pl),
+            Some(pl) => assert!(close(
+                row[col("raw_pl")].parse::<f64>().expect("pl"),
+                pl,
+                1e-15
+            )),
         }
         assert_eq!(row[col("raw_gap")], "", "no snapshot: the gap is unknown");
         assert_eq!(Value::from(row[col("regime")]), entry["regime"]);
