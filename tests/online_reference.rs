@@ -152,11 +152,12 @@ fn check(
             None => prop_assert_eq!(raw.pl, None, "tick {}", e.tick),
             Some((dr, dp)) => {
                 defined += 1;
-                // The debiased √max(0, ·) is ill-conditioned near 0 (√ of a rounding error is
-                // ~1e-9), so it is compared on the squared scale.
+                // The debiased √max(0, ·) is ill-conditioned near 0: a key whose bias-corrected
+                // square is a rounding error (~1e-17) reads ~5e-9 instead of 0, and that survives
+                // the max or mean over keys. So debiased values get an absolute 1e-7 slack.
                 let same = |a: f64, b: f64| {
                     if debiased {
-                        close(a * a, b * b)
+                        (a - b).abs() <= 1e-7 || close(a, b)
                     } else {
                         close(a, b)
                     }

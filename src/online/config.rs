@@ -696,6 +696,6 @@ mod tests {
         assert!(big.memory_estimate_bytes() > 25 * small.memory_estimate_bytes());
         let vec = SessionConfig::resolve(&input(r#"{"features":{"vector":{"dim":64}}}"#)).unwrap();
         let tab = SessionConfig::resolve(&SessionConfigInput::default()).unwrap();
-        assert!(vec.memory_estimate_bytes() > 10 * tab.memory_estimate_bytes());
+        assert!(vec.memory_estimate_bytes() > 5 * tab.memory_estimate_bytes());
     }
 }

@@ -211,7 +211,7 @@ impl Session {
         let mut session = Session {
             id,
             labels,
-            windows: Windows::new(encoder.is_none(), width),
+            windows: Windows::new(encoder.is_none(), width, config.window_capacity()),
             encoder,
             created_ms: now,
             last_activity_ms: now,

@@ -60,7 +60,12 @@ pub struct Windows {
     /// φ row width (0 for tabular sessions).
     width: usize,
     tabular: bool,
-    mask: u64,
+    /// Rows allocated; row of `seq` is `seq − base` wrapped once (see `slot`).
+    cap: u64,
+    /// Most rows the windows can ever hold (the config's window capacity): growth stops there,
+    /// so the ring never over-allocates by more than doubling below that cap.
+    max_rows: u64,
+    base: u64,
     head: u64,
     in_o: u64,
     in_r: u64,
@@ -83,12 +88,15 @@ pub struct Windows {
 const INITIAL_ROWS: usize = 1024;
 
 impl Windows {
-    pub fn new(tabular: bool, width: usize) -> Windows {
-        let rows = INITIAL_ROWS;
+    /// `max_rows` is the config's `window_capacity()`; validation keeps the ring within it.
+    pub fn new(tabular: bool, width: usize, max_rows: u64) -> Windows {
+        let rows = (INITIAL_ROWS as u64).min(max_rows.max(1)) as usize;
         Windows {
             width,
             tabular,
-            mask: rows as u64 - 1,
+            cap: rows as u64,
+            max_rows: max_rows.max(1),
+            base: 0,
             head: 0,
             in_o: 0,
             in_r: 0,
@@ -149,14 +157,15 @@ impl Windows {
 
     #[inline]
     fn slot(&self, seq: u64) -> usize {
-        (seq & self.mask) as usize
+        // Invariant: head − base < cap and tail − head ≤ cap, so one subtraction wraps.
+        let i = seq - self.base;
+        (if i >= self.cap { i - self.cap } else { i }) as usize
     }
 
-    /// Double the ring, keeping every live row at `seq & new_mask`.
+    /// Grow the ring (doubling, up to `max_rows`), moving the live rows to the front.
     fn grow(&mut self) {
-        let old_rows = self.steps.len();
-        let rows = old_rows * 2;
-        let new_mask = rows as u64 - 1;
+        let old_rows = self.cap;
+        let rows = (2 * old_rows).min(self.max_rows).max(old_rows + 1) as usize;
         let mut steps = vec![0; rows];
         let mut keys = vec![0; rows];
         let mut rewards = vec![0.0; rows];
@@ -167,7 +176,7 @@ impl Windows {
         };
         let mut phi = vec![0.0; rows * self.width];
         for seq in self.head..self.tail {
-            let (o, n) = (self.slot(seq), (seq & new_mask) as usize);
+            let (o, n) = (self.slot(seq), (seq - self.head) as usize);
             steps[n] = self.steps[o];
             keys[n] = self.keys[o];
             rewards[n] = self.rewards[o];
@@ -182,7 +191,8 @@ impl Windows {
         self.rewards = rewards;
         self.nexts = nexts;
         self.phi = phi;
-        self.mask = new_mask;
+        self.base = self.head;
+        self.cap = rows as u64;
     }
 
     fn intern_key(&mut self, key: u64) -> u32 {
@@ -239,7 +249,7 @@ impl Windows {
 
     #[inline]
     fn reserve_row(&mut self) -> usize {
-        if self.tail - self.head == self.steps.len() as u64 {
+        if self.tail - self.head == self.cap {
             self.grow();
         }
         self.slot(self.tail)
@@ -359,6 +369,9 @@ impl Windows {
             self.free_keys.push(k);
         }
         self.head += 1;
+        if self.head - self.base >= self.cap {
+            self.base += self.cap;
+        }
     }
 
     /// Move the windows to tick `t`: R = (t−w1, t], O = (t−2·w1, t−w1]. Steps are signed so the
@@ -455,17 +468,33 @@ impl Windows {
         let d = mean_r - mean_o;
         // ‖μ_R − μ_O‖² and the traces of the per-window covariances of φ.
         let (dp2, tr_r, tr_o) = if self.tabular {
-            let [rr, ro, oo] = acc.s2.map(|v| v as f64);
-            let dp2 = rr / (n_r * n_r) - 2.0 * ro / (n_r * n_o) + oo / (n_o * n_o);
-            // One-hot rows: Σ‖φ_i − μ‖² = n − n‖μ‖² = n − Σc²/n.
-            let tr = |n: f64, sq: f64| {
-                if n >= 2.0 {
-                    ((n - sq / n) / (n - 1.0)).max(0.0)
+            // ‖μ_R − μ_O‖² = (Σc_R²·n_O² − 2Σc_R·c_O·n_R·n_O + Σc_O²·n_R²) / (n_R²·n_O²): the
+            // numerator in exact integers, so equal distributions read exactly 0 (the expanded
+            // form in floating point would leave a rounding error whose √ is ~1e-9).
+            let [rr, ro, oo] = acc.s2;
+            let (nr, no) = (acc.n[RECENT], acc.n[OLD]);
+            let exact = || -> Option<f64> {
+                let (rr, ro, oo) = (rr as i128, ro as i128, oo as i128);
+                let (nr, no) = (nr as i128, no as i128);
+                let a = rr.checked_mul(no.checked_mul(no)?)?;
+                let b = ro.checked_mul(nr.checked_mul(no)?)?.checked_mul(2)?;
+                let c = oo.checked_mul(nr.checked_mul(nr)?)?;
+                Some((a - b + c) as f64 / ((nr * nr) as f64 * (no * no) as f64))
+            };
+            let dp2 = exact().unwrap_or_else(|| {
+                let [rr, ro, oo] = [rr, ro, oo].map(|v| v as f64);
+                rr / (n_r * n_r) - 2.0 * ro / (n_r * n_o) + oo / (n_o * n_o)
+            });
+            // One-hot rows: Σ‖φ_i − μ‖² = n − Σc²/n, so tr Σ = (n² − Σc²) / (n(n − 1)).
+            let tr = |n: u64, sq: u64| {
+                if n >= 2 {
+                    let n128 = n as u128;
+                    (n128 * n128).saturating_sub(sq as u128) as f64 / (n as f64 * (n - 1) as f64)
                 } else {
                     0.0
                 }
             };
-            (dp2, tr(n_r, rr), tr(n_o, oo))
+            (dp2, tr(nr, rr), tr(no, oo))
         } else {
             let w = self.width;
             let base = k as usize * 2 * w;
@@ -525,7 +554,7 @@ mod tests {
 
     #[test]
     fn windows_split_steps_into_recent_old_and_pending() {
-        let mut w = Windows::new(true, 0);
+        let mut w = Windows::new(true, 0, 1 << 20);
         for step in 1..=25 {
             w.push_tabular(step, 7, step as f64, step % 3);
         }
@@ -545,7 +574,7 @@ mod tests {
 
     #[test]
     fn tabular_next_state_sums_match_a_direct_count() {
-        let mut w = Windows::new(true, 0);
+        let mut w = Windows::new(true, 0, 1 << 20);
         // key 1: old window next states [0,0,1,2], recent [1,1,1,2].
         let nexts = [0u64, 0, 1, 2, 1, 1, 1, 2];
         for (i, &nx) in nexts.iter().enumerate() {
@@ -562,7 +591,7 @@ mod tests {
 
     #[test]
     fn keys_are_released_when_their_last_transition_leaves() {
-        let mut w = Windows::new(true, 0);
+        let mut w = Windows::new(true, 0, 1 << 20);
         for step in 1..=5000 {
             w.push_tabular(step, step, 1.0, 0);
             w.advance(step, 10);
@@ -573,8 +602,26 @@ mod tests {
     }
 
     #[test]
+    fn the_ring_stops_growing_at_its_capacity_and_wraps_correctly() {
+        // Windows of 2·w1 = 20 steps plus h = 5 pending: at most 25 rows.
+        let mut w = Windows::new(true, 0, 25);
+        let mut sum = 0.0;
+        for step in 1..=1000u64 {
+            w.push_tabular(step, step % 3, step as f64, 0);
+            if step % 5 == 0 {
+                w.advance(step, 10);
+                sum = w.accs.iter().map(|a| a.sum_r[0] + a.sum_r[1]).sum::<f64>();
+                assert!(w.len() <= 25);
+            }
+        }
+        assert_eq!(w.steps.len(), 25);
+        // The windows hold steps 981..=1000.
+        assert_eq!(sum, (981..=1000).sum::<u64>() as f64);
+    }
+
+    #[test]
     fn the_ring_grows_and_keeps_every_row() {
-        let mut w = Windows::new(false, 2);
+        let mut w = Windows::new(false, 2, 1 << 20);
         for step in 0..3000u64 {
             w.push_vector(step, step % 5, step as f64, &[step as f64, 1.0]);
         }
@@ -587,7 +634,7 @@ mod tests {
 
     #[test]
     fn recomputing_floating_sums_reproduces_the_incremental_ones_on_exact_data() {
-        let mut w = Windows::new(false, 3);
+        let mut w = Windows::new(false, 3, 1 << 20);
         for step in 1..=200u64 {
             let x = (step % 7) as f64;
             w.push_vector(step, step % 4, x, &[x, -x, 0.5]);
