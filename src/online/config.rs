@@ -549,18 +549,28 @@ impl SessionConfig {
     /// Worst case: every stored transition has its own key. History is counted by the store.
     pub fn memory_estimate_bytes(&self) -> u64 {
         let rows = self.window_capacity();
-        let phi_map = match &self.features {
-            Features::Vector(v) => match v.phi_map {
-                Some(PhiMap::RandomFeatures(m)) => (m * (v.dim + 1) * 8) as u64,
-                None => 0,
-            },
+        // Fixed matrices: the random-feature map and the simhash projections.
+        let fixed = match &self.features {
+            Features::Vector(v) => {
+                let map = match v.phi_map {
+                    Some(PhiMap::RandomFeatures(m)) => (m * (v.dim + 1) * 8) as u64,
+                    None => 0,
+                };
+                let proj = match v.keying {
+                    Some(Keying::Simhash(bits)) => {
+                        bits as u64 * (v.state_dim() + v.action_dim.unwrap_or(0)) as u64 * 8
+                    }
+                    _ => 0,
+                };
+                map + proj
+            }
             Features::Tabular(_) => 0,
         };
-        // The ring grows by doubling: up to 2× its live rows.
-        let ring = 2 * rows * ring_row_bytes(&self.features);
+        // The ring grows by doubling but never past `window_capacity` rows.
+        let ring = rows * ring_row_bytes(&self.features);
         let keys = rows * key_bytes(&self.features);
         let curvature_lag = (self.w2 / self.h + 2) * 16;
-        ring + keys + phi_map + curvature_lag + 4096
+        ring + keys + fixed + curvature_lag + 4096
     }
 }
 
