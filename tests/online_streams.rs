@@ -763,3 +763,51 @@ fn robust_reads_near_zero_when_stationary_while_paper_shows_its_noise_floor() {
         "robust {robust_still} → {robust_drift}"
     );
 }
+
+#[test]
+fn the_random_feature_map_equals_sending_the_mapped_features() {
+    use htsched::online::features::RandomFeatures;
+    let cfg = |features: serde_json::Value| {
+        json!({"w1": 50, "w2": 100, "h": 25, "minibatch": 0, "min_samples": 2, "seed": 9,
+               "features": features})
+    };
+    let mut mapped = session(cfg(
+        json!({"vector": {"dim": 3, "phi_map": {"random_features": 5}}}),
+    ));
+    let mut direct = session(cfg(json!({"vector": {"dim": 5}})));
+    let map = RandomFeatures::new(3, 5, 9);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let n = 400;
+    let raw: Vec<Vec<f64>> = (0..n)
+        .map(|i| {
+            (0..3)
+                .map(|_| rng.random_range(-1.0..1.0) + i as f64 / 200.0)
+                .collect()
+        })
+        .collect();
+    let phi: Vec<Vec<f64>> = raw
+        .iter()
+        .map(|x| {
+            let mut out = vec![0.0; 5];
+            map.apply(x, &mut out);
+            out
+        })
+        .collect();
+    let keys: Vec<u64> = (0..n as u64).map(|i| i % 4).collect();
+    let r = vec![0.0; n];
+    for (s, rows) in [(&mut mapped, raw), (&mut direct, phi)] {
+        s.ingest(TransitionBatch {
+            key: Some(keys.clone()),
+            r: r.clone(),
+            phi_next: Some(rows),
+            ..TransitionBatch::default()
+        })
+        .unwrap();
+    }
+    let (hm, hd) = (mapped.history(), direct.history());
+    assert_eq!(hm.len(), 16);
+    assert!(hm
+        .iter()
+        .any(|e| e.schedule.proxies.raw.dp.unwrap_or(0.0) > 0.0));
+    assert_eq!(hm, hd);
+}
