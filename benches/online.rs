@@ -152,6 +152,19 @@ fn bench_memory(_: &mut Criterion) {
          ({:.1} B/transition; raw (t,s,a,r,s') = 40 B)",
         w as f64 / held as f64
     );
+    let mut v = session(json!({"features": {"vector": {"dim": 32}}}));
+    for b in vector_batches(4, 32, 8) {
+        v.ingest(b).unwrap();
+    }
+    let w = v.window_memory_bytes();
+    let held = v.detail().window_transitions;
+    println!(
+        "memory: vector dim 32: {w} B for {held} transitions and {} keys \
+         ({:.1} B/transition; raw (t,key,r,phi) = {} B)",
+        v.detail().window_keys,
+        w as f64 / held as f64,
+        8 * 3 + 8 * 32
+    );
 }
 
 criterion_group!(benches, bench_ingest, bench_tick, bench_memory);

@@ -474,12 +474,15 @@ impl Windows {
             let [rr, ro, oo] = acc.s2;
             let (nr, no) = (acc.n[RECENT], acc.n[OLD]);
             let exact = || -> Option<f64> {
+                // With counts below 2^31 every product is below 2^124 and the sum fits i128;
+                // plain i128 multiplication avoids the slow overflow-checked routine.
+                if nr >= 1 << 31 || no >= 1 << 31 {
+                    return None;
+                }
                 let (rr, ro, oo) = (rr as i128, ro as i128, oo as i128);
                 let (nr, no) = (nr as i128, no as i128);
-                let a = rr.checked_mul(no.checked_mul(no)?)?;
-                let b = ro.checked_mul(nr.checked_mul(no)?)?.checked_mul(2)?;
-                let c = oo.checked_mul(nr.checked_mul(nr)?)?;
-                Some((a - b + c) as f64 / ((nr * nr) as f64 * (no * no) as f64))
+                let num = rr * (no * no) - 2 * ro * (nr * no) + oo * (nr * nr);
+                Some(num as f64 / ((nr * nr) as f64 * (no * no) as f64))
             };
             let dp2 = exact().unwrap_or_else(|| {
                 let [rr, ro, oo] = [rr, ro, oo].map(|v| v as f64);
