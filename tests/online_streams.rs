@@ -811,3 +811,59 @@ fn the_random_feature_map_equals_sending_the_mapped_features() {
         .any(|e| e.schedule.proxies.raw.dp.unwrap_or(0.0) > 0.0));
     assert_eq!(hm, hd);
 }
+
+#[test]
+fn the_gap_is_kept_with_its_age_and_the_relative_threshold_scales_with_q() {
+    let run = |gap_scale: &str| {
+        let mut s = session(json!({"w1": 10, "w2": 10, "h": 10, "gap_scale": gap_scale}));
+        let quiet = |s: &mut Session, from: u64| {
+            let trs: Vec<Tr> = (from..from + 10)
+                .map(|t| Tr {
+                    t,
+                    s: 0,
+                    a: 0,
+                    r: 0.0,
+                    s_next: 0,
+                })
+                .collect();
+            feed(s, &trs, 10);
+        };
+        // Large Q values, as a DQN reports: gap 0.5, ranges 100 and 300 → median 200.
+        let out = s
+            .q_snapshot(QSnapshot {
+                t: Some(5),
+                q: Some(vec![vec![100.0, 99.5, 0.0], vec![300.0, 0.0, 10.0]]),
+                candidates: None,
+            })
+            .unwrap();
+        assert!(close(out.gap, 0.5));
+        quiet(&mut s, 1);
+        quiet(&mut s, 11);
+        quiet(&mut s, 21);
+        (s.history(), out.kink)
+    };
+    let (abs, abs_kink) = run("absolute");
+    // 0.5 > ε_gap = 0.01: no kink; the gap is kept, and ages, through periods without snapshots.
+    assert!(!abs_kink);
+    assert_eq!(
+        abs.iter()
+            .map(|e| e.schedule.proxies.raw.kink)
+            .collect::<Vec<_>>(),
+        [0.0; 3]
+    );
+    assert_eq!(
+        abs.iter().map(|e| e.schedule.gap_age).collect::<Vec<_>>(),
+        [Some(5), Some(15), Some(25)]
+    );
+    assert!(abs.iter().all(|e| e.schedule.proxies.raw.gap == Some(0.5)));
+    // Relative: 0.5 ≤ 0.01 · 200, a kink at every tick while the gap is kept.
+    let (rel, rel_kink) = run("relative");
+    assert!(rel_kink);
+    assert_eq!(
+        rel.iter()
+            .map(|e| e.schedule.proxies.raw.kink)
+            .collect::<Vec<_>>(),
+        [1.0; 3]
+    );
+    assert!(rel[2].schedule.proxies.smoothed.kink > rel[0].schedule.proxies.smoothed.kink);
+}
