@@ -156,7 +156,7 @@ impl VectorFeatures {
 /// `features` (SPEC §1.2). On the wire: `"tabular"`, `{"tabular": {"n_states", "n_actions"}}`
 /// or `{"vector": {"dim", "keying"?, "state_dim"?, "phi_map"?, "action_dim"?}}`.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq, ToSchema)]
-#[serde(rename_all = "snake_case", try_from = "FeaturesRepr")]
+#[serde(rename_all = "snake_case", try_from = "serde_json::Value")]
 pub enum Features {
     Tabular(TabularFeatures),
     Vector(VectorFeatures),
@@ -168,14 +168,6 @@ impl Default for Features {
     }
 }
 
-/// The accepted spellings of `features`: the bare name `"tabular"` or the tagged object.
-#[derive(Deserialize)]
-#[serde(untagged)]
-enum FeaturesRepr {
-    Name(String),
-    Tagged(FeaturesTagged),
-}
-
 #[derive(Deserialize)]
 #[serde(rename_all = "snake_case", deny_unknown_fields)]
 enum FeaturesTagged {
@@ -183,16 +175,22 @@ enum FeaturesTagged {
     Vector(VectorFeatures),
 }
 
-impl TryFrom<FeaturesRepr> for Features {
+/// The accepted spellings of `features`: the bare name `"tabular"` or the tagged object. Going
+/// through a JSON value (rather than an untagged enum) keeps serde's precise message, e.g.
+/// "missing field `dim`", instead of "data did not match any variant".
+impl TryFrom<serde_json::Value> for Features {
     type Error = String;
-    fn try_from(repr: FeaturesRepr) -> std::result::Result<Self, String> {
-        match repr {
-            FeaturesRepr::Name(name) if name == "tabular" => Ok(Features::default()),
-            FeaturesRepr::Name(name) => Err(format!(
+    fn try_from(value: serde_json::Value) -> std::result::Result<Self, String> {
+        match value {
+            serde_json::Value::String(name) if name == "tabular" => Ok(Features::default()),
+            serde_json::Value::String(name) => Err(format!(
                 "unknown features `{name}`: expected \"tabular\", {{\"tabular\": {{..}}}} or {{\"vector\": {{\"dim\": m, ..}}}}"
             )),
-            FeaturesRepr::Tagged(FeaturesTagged::Tabular(t)) => Ok(Features::Tabular(t)),
-            FeaturesRepr::Tagged(FeaturesTagged::Vector(v)) => Ok(Features::Vector(v)),
+            other => match serde_json::from_value::<FeaturesTagged>(other) {
+                Ok(FeaturesTagged::Tabular(t)) => Ok(Features::Tabular(t)),
+                Ok(FeaturesTagged::Vector(v)) => Ok(Features::Vector(v)),
+                Err(e) => Err(format!("invalid features: {e}")),
+            },
         }
     }
 }
@@ -637,6 +635,11 @@ mod tests {
         assert_eq!(v.phi_dim(), 16);
         assert_eq!(v.action_dim, Some(2));
         assert!(serde_json::from_str::<SessionConfigInput>(r#"{"features":"vectorish"}"#).is_err());
+        let err =
+            serde_json::from_str::<SessionConfigInput>(r#"{"features":{"vector":{"dims":3}}}"#)
+                .unwrap_err()
+                .to_string();
+        assert!(err.contains("dims"), "{err}");
     }
 
     #[test]
