@@ -37,7 +37,8 @@ impl AppState {
         let sessions = SessionStore::new(StoreLimits {
             max_sessions: config.limits.max_sessions,
             max_session_bytes: config.limits.max_session_bytes,
-        });
+        })
+        .with_history_len(config.limits.history_len);
         let certificates = JobQueue::new(config.certify.workers, config.certify.queue_capacity);
         AppState {
             metrics: Arc::new(Metrics::new(config.metrics.per_session)),
