@@ -111,6 +111,9 @@ fn assert_error(status: u16, body: &Value, expected: u16, field: Option<&str>, w
     }
 }
 
+/// (what, content type, body, expected status, field the error must name).
+type BadCase = (&'static str, &'static str, Vec<u8>, u16, Option<&'static str>);
+
 #[tokio::test]
 async fn every_bad_batch_is_refused_precisely_and_leaves_the_session_unchanged() {
     let app = spawn_app_with(|c| c.limits.max_body_bytes = 64 * 1024).await;
@@ -121,7 +124,7 @@ async fn every_bad_batch_is_refused_precisely_and_leaves_the_session_unchanged()
     let path = format!("/v1/sessions/{id}/transitions");
     let raw = |text: &str| text.as_bytes().to_vec();
 
-    let cases: Vec<(&str, &str, Vec<u8>, u16, Option<&str>)> = vec![
+    let cases: Vec<BadCase> = vec![
         (
             "NaN token",
             "application/json",
