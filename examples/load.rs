@@ -88,7 +88,12 @@ async fn create(client: &reqwest::Client, base: &str, id: &str) {
         .send()
         .await
         .expect("create");
-    assert_eq!(response.status(), 201, "{}", response.text().await.unwrap_or_default());
+    assert_eq!(
+        response.status(),
+        201,
+        "{}",
+        response.text().await.unwrap_or_default()
+    );
 }
 
 async fn post_batch(client: &reqwest::Client, url: &str, body: &str) {
@@ -184,7 +189,12 @@ async fn main() {
     let small = batch_body(64, 2);
     // Fill every session once so the schedules are not all trivially at version 0 reads.
     for i in 0..args.sessions {
-        post_batch(&client, &format!("{base}/v1/sessions/live-{i}/transitions"), &small).await;
+        post_batch(
+            &client,
+            &format!("{base}/v1/sessions/live-{i}/transitions"),
+            &small,
+        )
+        .await;
     }
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let writer = {

@@ -38,11 +38,11 @@ const BLOCKING_THRESHOLD_BYTES: usize = 16 * 1024;
     request_body(
         description = "`application/json`: one columnar batch `{t?, s, a, r, s_next}` (tabular) or `{t?, key?|state?, a, r, phi_next}` (vector). `application/x-ndjson`: one batch or one transition object per line.",
         content(
-            (Object = "application/json"),
+            (TransitionBatch = "application/json"),
             (String = "application/x-ndjson"),
         )),
     responses(
-        (status = 200, description = "`{accepted, step, ticks, updates, holds, schedule}` (NDJSON adds `lines`)", body = Object),
+        (status = 200, description = "`{accepted, step, ticks, updates, holds, schedule}` (NDJSON adds `lines`)", body = IngestOutcome),
         (status = 400, description = "malformed JSON (`field` is the path)"),
         (status = 404, description = "unknown session"),
         (status = 409, description = "a step below the session's step"),
@@ -293,9 +293,9 @@ pub(crate) fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
 /// Record a Q snapshot: `{t?, q: [[..]]}` (B×A) or `{t?, candidates: [[..]]}` (ragged).
 #[utoipa::path(post, path = "/v1/sessions/{id}/q-snapshots", tag = "sessions",
     params(("id" = String, Path, description = "session id")),
-    request_body(content = Object, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`", content_type = "application/json"),
+    request_body(content = QSnapshot, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`", content_type = "application/json"),
     responses(
-        (status = 200, description = "`{gap, kink, schedule}`", body = Object),
+        (status = 200, description = "`{gap, kink, schedule}`", body = SnapshotOutcome),
         (status = 400, description = "malformed JSON"),
         (status = 404, description = "unknown session"),
         (status = 409, description = "a step below the session's step"),

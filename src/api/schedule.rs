@@ -15,7 +15,7 @@ use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use futures::Stream;
 use serde::{Deserialize, Serialize};
-use utoipa::IntoParams;
+use utoipa::{IntoParams, ToSchema};
 
 use crate::api::{ApiError, Json};
 use crate::online::{HistoryEntry, Schedule};
@@ -44,7 +44,7 @@ fn query_error(rejection: QueryRejection) -> ApiError {
 #[utoipa::path(get, path = "/v1/sessions/{id}/schedule", tag = "sessions",
     params(("id" = String, Path, description = "session id"), ScheduleQuery),
     responses(
-        (status = 200, description = "the schedule object `{version, step, next_tick, eta, nu, lambda, depth, budget, multipliers, proxies, geometric_load, regime, warming_up, gap_age}`", body = Object),
+        (status = 200, description = "the schedule object `{version, step, next_tick, eta, nu, lambda, depth, budget, multipliers, proxies, geometric_load, regime, warming_up, gap_age}`", body = Schedule),
         (status = 400, description = "bad query"),
         (status = 404, description = "unknown session (or deleted while waiting)"),
     ))]
@@ -172,7 +172,7 @@ pub struct HistoryQuery {
 }
 
 /// `GET /v1/sessions/{id}/history` as JSON.
-#[derive(Serialize)]
+#[derive(Serialize, ToSchema)]
 pub struct HistoryResponse {
     pub id: String,
     pub entries: Vec<HistoryEntry>,
@@ -182,7 +182,7 @@ pub struct HistoryResponse {
 #[utoipa::path(get, path = "/v1/sessions/{id}/history", tag = "sessions",
     params(("id" = String, Path, description = "session id"), HistoryQuery),
     responses(
-        (status = 200, description = "`{id, entries: [schedule + {tick, applied}]}`", body = Object),
+        (status = 200, description = "`{id, entries: [schedule + {tick, applied}]}`", body = HistoryResponse),
         (status = 200, description = "CSV, one row per tick, header first", content_type = "text/csv"),
         (status = 400, description = "unknown format"),
         (status = 404, description = "unknown session"),

@@ -12,6 +12,7 @@ use axum::response::{IntoResponse, Response};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use serde_json::error::Category;
+use utoipa::ToSchema;
 use utoipa_axum::{router::OpenApiRouter, routes};
 
 use crate::api::{ApiError, Json};
@@ -158,8 +159,8 @@ pub(crate) fn create_error(error: OnlineError) -> ApiError {
     }
 }
 
-/// `POST /v1/sessions` answer and `GET /v1/sessions/{id}` is the core's `SessionDetail`.
-#[derive(Serialize)]
+/// The `POST /v1/sessions` answer (`GET /v1/sessions/{id}` answers the core's `SessionDetail`).
+#[derive(Serialize, ToSchema)]
 pub struct CreatedSession {
     pub id: String,
     pub config: SessionConfig,
@@ -170,9 +171,9 @@ pub struct CreatedSession {
 /// Create a session: `{id?, config?, labels?}` → 201 with the resolved config and the base
 /// schedule (version 0).
 #[utoipa::path(post, path = "/v1/sessions", tag = "sessions",
-    request_body(content = Object, description = "`{id?, config?, labels?}` (SPEC §1.1)", content_type = "application/json"),
+    request_body(content = CreateSession, description = "`{id?, config?, labels?}` (SPEC §1.1)", content_type = "application/json"),
     responses(
-        (status = 201, description = "`{id, config, labels, schedule}`", body = Object),
+        (status = 201, description = "`{id, config, labels, schedule}`", body = CreatedSession),
         (status = 400, description = "bad config; `field` names it"),
         (status = 409, description = "the id exists"),
         (status = 415, description = "not `application/json`"),
@@ -214,14 +215,14 @@ pub async fn create_session(
         .into_response())
 }
 
-#[derive(Serialize)]
+#[derive(Serialize, ToSchema)]
 pub struct SessionList {
     pub sessions: Vec<SessionSummary>,
 }
 
 /// List sessions: id, step, regime, version and last activity of each.
 #[utoipa::path(get, path = "/v1/sessions", tag = "sessions",
-    responses((status = 200, description = "`{sessions: [{id, step, regime, version, last_activity_ms}]}`", body = Object)))]
+    responses((status = 200, description = "`{sessions: [{id, step, regime, version, last_activity_ms}]}`", body = SessionList)))]
 pub async fn list_sessions(State(state): State<AppState>) -> Json<SessionList> {
     let mut sessions = state.sessions.list();
     sessions.sort_by(|a, b| a.id.cmp(&b.id));
@@ -232,7 +233,7 @@ pub async fn list_sessions(State(state): State<AppState>) -> Json<SessionList> {
 #[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions",
     params(("id" = String, Path, description = "session id")),
     responses(
-        (status = 200, description = "session detail", body = Object),
+        (status = 200, description = "session detail", body = crate::online::SessionDetail),
         (status = 404, description = "unknown session"),
     ))]
 pub async fn get_session(

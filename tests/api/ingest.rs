@@ -112,7 +112,13 @@ fn assert_error(status: u16, body: &Value, expected: u16, field: Option<&str>, w
 }
 
 /// (what, content type, body, expected status, field the error must name).
-type BadCase = (&'static str, &'static str, Vec<u8>, u16, Option<&'static str>);
+type BadCase = (
+    &'static str,
+    &'static str,
+    Vec<u8>,
+    u16,
+    Option<&'static str>,
+);
 
 #[tokio::test]
 async fn every_bad_batch_is_refused_precisely_and_leaves_the_session_unchanged() {

@@ -248,6 +248,17 @@ async fn the_openapi_document_lists_every_route_the_router_serves() {
             );
         }
     }
+    // The bodies are described by the same types the handlers serialise.
+    let schemas = doc["components"]["schemas"].as_object().expect("schemas");
+    for schema in [
+        "Schedule",
+        "TransitionBatch",
+        "QSnapshot",
+        "SessionDetail",
+        "CreateSession",
+    ] {
+        assert!(schemas.contains_key(schema), "no schema {schema}");
+    }
     // And every documented session operation is really served (no 404/405 from the router).
     app.create(json!({"id": "o-1"})).await;
     for (path, item) in paths.iter().filter(|(p, _)| p.starts_with("/v1/sessions")) {
