@@ -322,3 +322,46 @@ pub async fn post_q_snapshot(
     }
     Ok(Json(outcome))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_single_transition_line_becomes_a_batch_of_one() {
+        let batch = line_batch(br#"{"t": 7, "s": 1, "a": 0, "r": 0.5, "s_next": 2}"#).unwrap();
+        assert_eq!(batch.t, Some(vec![7]));
+        assert_eq!(batch.s, Some(vec![1]));
+        assert_eq!(batch.a, Some(serde_json::json!([0])));
+        assert_eq!(batch.r, vec![0.5]);
+        assert_eq!(batch.s_next, Some(vec![2]));
+        let vector =
+            line_batch(br#"{"key": 3, "a": 1, "r": 1.0, "phi_next": [0.1, 0.2]}"#).unwrap();
+        assert_eq!(vector.key, Some(vec![3]));
+        assert_eq!(vector.phi_next, Some(vec![vec![0.1, 0.2]]));
+    }
+
+    #[test]
+    fn a_batch_line_is_read_as_it_is() {
+        let batch =
+            line_batch(br#"{"s": [1, 2], "a": [0, 1], "r": [0.5, 0.25], "s_next": [2, 3]}"#)
+                .unwrap();
+        assert_eq!(batch.s, Some(vec![1, 2]));
+        assert_eq!(batch.r, vec![0.5, 0.25]);
+        assert_eq!(batch.t, None);
+    }
+
+    #[test]
+    fn a_line_that_is_not_an_object_or_has_a_bad_value_names_the_problem() {
+        let error = line_batch(b"[1, 2]").unwrap_err();
+        assert_eq!(error.status, StatusCode::UNPROCESSABLE_ENTITY);
+        let error = line_batch(br#"{"s": 1, "a": 0, "r": "x", "s_next": 2}"#).unwrap_err();
+        assert_eq!(error.status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(error.field.as_deref(), Some("r[0]"));
+        let error = line_batch(br#"{"s": 1, "r": NaN}"#).unwrap_err();
+        assert_eq!(error.status, StatusCode::BAD_REQUEST);
+        let error = line_batch(br#"{"s": 1, "a": 0, "r": 1e400, "s_next": 2}"#).unwrap_err();
+        assert_eq!(error.status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(error.code, "invalid_input");
+    }
+}

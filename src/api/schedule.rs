@@ -288,3 +288,65 @@ pub fn history_csv(entries: &[HistoryEntry]) -> String {
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::online::{Multipliers, ProxyReport, RawProxies, Regime, SmoothedProxies};
+
+    #[test]
+    fn a_csv_row_has_one_cell_per_header_column_and_null_as_empty() {
+        let schedule = Schedule {
+            version: 2,
+            step: 1000,
+            next_tick: 2000,
+            eta: 2.5e-4,
+            nu: 5e-3,
+            lambda: 1.2e-4,
+            depth: 10,
+            budget: 70,
+            multipliers: Multipliers {
+                eta: 0.8,
+                nu: 1.0,
+                lambda: 1.2,
+            },
+            proxies: ProxyReport {
+                raw: RawProxies {
+                    dr: Some(0.2),
+                    dp: Some(0.0),
+                    pl: Some(0.2),
+                    curv: None,
+                    gap: None,
+                    kink: 0.0,
+                },
+                smoothed: SmoothedProxies {
+                    pl: 0.19,
+                    curv: 0.0,
+                    kink: 0.0,
+                },
+            },
+            geometric_load: 1900.0,
+            regime: Regime::LengthKink,
+            warming_up: false,
+            gap_age: None,
+        };
+        let entry = HistoryEntry {
+            tick: 1000,
+            applied: true,
+            schedule,
+        };
+        let csv = history_csv(&[entry]);
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), 2);
+        let cells: Vec<&str> = lines[1].split(',').collect();
+        assert_eq!(cells.len(), HISTORY_CSV_HEADER.len());
+        let cell = |name: &str| cells[HISTORY_CSV_HEADER.iter().position(|h| *h == name).unwrap()];
+        assert_eq!(cell("tick"), "1000");
+        assert_eq!(cell("applied"), "true");
+        assert_eq!(cell("eta").parse::<f64>().unwrap(), 2.5e-4);
+        assert_eq!(cell("raw_curv"), "");
+        assert_eq!(cell("raw_gap"), "");
+        assert_eq!(cell("gap_age"), "");
+        assert_eq!(cell("regime"), "length+kink");
+    }
+}
