@@ -15,7 +15,7 @@ use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use futures::Stream;
 use serde::{Deserialize, Serialize};
-use utoipa::IntoParams;
+use utoipa::{IntoParams, ToSchema};
 
 use crate::api::{ApiError, Json};
 use crate::online::{HistoryEntry, Schedule};
@@ -44,7 +44,7 @@ fn query_error(rejection: QueryRejection) -> ApiError {
 #[utoipa::path(get, path = "/v1/sessions/{id}/schedule", tag = "sessions",
     params(("id" = String, Path, description = "session id"), ScheduleQuery),
     responses(
-        (status = 200, description = "the schedule object `{version, step, next_tick, eta, nu, lambda, depth, budget, multipliers, proxies, geometric_load, regime, warming_up, gap_age}`", body = Object),
+        (status = 200, description = "the schedule object `{version, step, next_tick, eta, nu, lambda, depth, budget, multipliers, proxies, geometric_load, regime, warming_up, gap_age}`", body = Schedule),
         (status = 400, description = "bad query"),
         (status = 404, description = "unknown session (or deleted while waiting)"),
     ))]
@@ -172,7 +172,7 @@ pub struct HistoryQuery {
 }
 
 /// `GET /v1/sessions/{id}/history` as JSON.
-#[derive(Serialize)]
+#[derive(Serialize, ToSchema)]
 pub struct HistoryResponse {
     pub id: String,
     pub entries: Vec<HistoryEntry>,
@@ -182,7 +182,7 @@ pub struct HistoryResponse {
 #[utoipa::path(get, path = "/v1/sessions/{id}/history", tag = "sessions",
     params(("id" = String, Path, description = "session id"), HistoryQuery),
     responses(
-        (status = 200, description = "`{id, entries: [schedule + {tick, applied}]}`", body = Object),
+        (status = 200, description = "`{id, entries: [schedule + {tick, applied}]}`", body = HistoryResponse),
         (status = 200, description = "CSV, one row per tick, header first", content_type = "text/csv"),
         (status = 400, description = "unknown format"),
         (status = 404, description = "unknown session"),
@@ -287,4 +287,66 @@ pub fn history_csv(entries: &[HistoryEntry]) -> String {
         out.push('\n');
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::online::{Multipliers, ProxyReport, RawProxies, Regime, SmoothedProxies};
+
+    #[test]
+    fn a_csv_row_has_one_cell_per_header_column_and_null_as_empty() {
+        let schedule = Schedule {
+            version: 2,
+            step: 1000,
+            next_tick: 2000,
+            eta: 2.5e-4,
+            nu: 5e-3,
+            lambda: 1.2e-4,
+            depth: 10,
+            budget: 70,
+            multipliers: Multipliers {
+                eta: 0.8,
+                nu: 1.0,
+                lambda: 1.2,
+            },
+            proxies: ProxyReport {
+                raw: RawProxies {
+                    dr: Some(0.2),
+                    dp: Some(0.0),
+                    pl: Some(0.2),
+                    curv: None,
+                    gap: None,
+                    kink: 0.0,
+                },
+                smoothed: SmoothedProxies {
+                    pl: 0.19,
+                    curv: 0.0,
+                    kink: 0.0,
+                },
+            },
+            geometric_load: 1900.0,
+            regime: Regime::LengthKink,
+            warming_up: false,
+            gap_age: None,
+        };
+        let entry = HistoryEntry {
+            tick: 1000,
+            applied: true,
+            schedule,
+        };
+        let csv = history_csv(&[entry]);
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), 2);
+        let cells: Vec<&str> = lines[1].split(',').collect();
+        assert_eq!(cells.len(), HISTORY_CSV_HEADER.len());
+        let cell = |name: &str| cells[HISTORY_CSV_HEADER.iter().position(|h| *h == name).unwrap()];
+        assert_eq!(cell("tick"), "1000");
+        assert_eq!(cell("applied"), "true");
+        assert_eq!(cell("eta").parse::<f64>().unwrap(), 2.5e-4);
+        assert_eq!(cell("raw_curv"), "");
+        assert_eq!(cell("raw_gap"), "");
+        assert_eq!(cell("gap_age"), "");
+        assert_eq!(cell("regime"), "length+kink");
+    }
 }
