@@ -3,7 +3,7 @@
 use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::middleware::{self, Next};
@@ -30,6 +30,28 @@ pub struct AppState {
     pub sessions: Arc<SessionStore>,
     pub metrics: Arc<Metrics>,
     pub certificates: Arc<JobQueue>,
+    pub shutdown: Shutdown,
+}
+
+/// Tells long-lived responses (SSE, long-polls, NDJSON streams) that the server is stopping, so
+/// a graceful shutdown finishes them instead of waiting on their clients forever.
+#[derive(Clone, Default)]
+pub struct Shutdown(Arc<tokio::sync::watch::Sender<bool>>);
+
+impl Shutdown {
+    pub fn trigger(&self) {
+        self.0.send_replace(true);
+    }
+
+    pub fn is_triggered(&self) -> bool {
+        *self.0.borrow()
+    }
+
+    /// Resolves once `trigger` has been called (at once if it already was).
+    pub async fn wait(&self) {
+        let mut receiver = self.0.subscribe();
+        let _ = receiver.wait_for(|&stopping| stopping).await;
+    }
 }
 
 impl AppState {
@@ -44,6 +66,7 @@ impl AppState {
             metrics: Arc::new(Metrics::new(config.metrics.per_session)),
             sessions: Arc::new(sessions),
             certificates: Arc::new(certificates),
+            shutdown: Shutdown::default(),
             config: Arc::new(config),
         }
     }
@@ -180,8 +203,12 @@ impl Application {
         signal: impl Future<Output = ()> + Send + 'static,
     ) -> std::io::Result<()> {
         tracing::info!(addr = %self.local_addr(), "htsched listening");
+        let shutdown = self.state.shutdown.clone();
         axum::serve(self.listener, self.router)
-            .with_graceful_shutdown(signal)
+            .with_graceful_shutdown(async move {
+                signal.await;
+                shutdown.trigger();
+            })
             .await
     }
 }
@@ -206,6 +233,4 @@ async fn shutdown_signal() {
         () = terminate => {},
     }
     tracing::info!("shutdown signal received; draining in-flight requests");
-    // Long-lived streams are told to end by the server; give them a moment.
-    tokio::time::sleep(Duration::from_millis(10)).await;
 }

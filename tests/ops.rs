@@ -102,3 +102,35 @@ async fn a_stopped_server_refuses_new_connections() {
     app.stop().await;
     assert!(tokio::net::TcpStream::connect(addr).await.is_err());
 }
+
+#[tokio::test]
+async fn graceful_shutdown_ends_open_event_streams_and_long_polls() {
+    let app = spawn_app().await;
+    let created = app
+        .client
+        .post(app.url("/v1/sessions"))
+        .json(&serde_json::json!({"id": "s"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(created.status(), 201);
+    let events = app
+        .client
+        .get(app.url("/v1/sessions/s/schedule/stream"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(events.status(), 200);
+    let poll = tokio::spawn(
+        app.client
+            .get(app.url("/v1/sessions/s/schedule?after_version=0&wait_ms=60000"))
+            .send(),
+    );
+    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    tokio::time::timeout(std::time::Duration::from_secs(10), app.stop())
+        .await
+        .expect("shutdown does not wait on open streams");
+    let polled = poll.await.unwrap().expect("the long-poll is answered");
+    assert_eq!(polled.status(), 200);
+    drop(events);
+}

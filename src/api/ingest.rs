@@ -176,7 +176,18 @@ async fn ingest_ndjson(state: AppState, handle: Arc<SessionHandle>, body: Body) 
         (error.status, axum::Json(body)).into_response()
     };
     loop {
-        let chunk = match stream.next().await {
+        let next = tokio::select! {
+            next = stream.next() => next,
+            () = state.shutdown.wait() => {
+                let error = ApiError::new(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "shutting_down",
+                    "the server is stopping; resend the rest of the stream",
+                );
+                return fail(error, line_no + 1, &progress);
+            }
+        };
+        let chunk = match next {
             Some(Ok(chunk)) => chunk,
             Some(Err(error)) => {
                 let error = ApiError::new(

@@ -13,7 +13,7 @@ use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use futures::Stream;
+use futures::{Stream, StreamExt};
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
@@ -77,6 +77,7 @@ pub async fn get_schedule(
                 break;
             }
             () = tokio::time::sleep_until(deadline) => break,
+            () = state.shutdown.wait() => break,
             () = check => {
                 if state.sessions.get(&id).is_err() {
                     return Err(gone(&id));
@@ -153,6 +154,9 @@ pub async fn schedule_stream(
             }
         }
     });
+    // The stream ends when the server stops, so a graceful shutdown does not wait on it.
+    let shutdown = state.shutdown.clone();
+    let stream = stream.take_until(async move { shutdown.wait().await });
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
 }
 
