@@ -1,10 +1,14 @@
 //! The command line: `serve` (the default), `certify` and `example`.
 
+use std::io::{IsTerminal, Read, Write};
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::certify::RingRegime;
+use crate::api::certificates::parse_path_input;
+use crate::certify::report::{self, ReportOptions};
+use crate::certify::{self, Progress, RingRegime};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -87,16 +91,95 @@ impl From<RegimeArg> for RingRegime {
     }
 }
 
-/// `htsched certify`: compute the certificate with a progress bar on a terminal.
+/// `htsched certify`: parse and validate the path exactly as `POST /v1/certificates` does,
+/// compute the certificate (a progress bar on standard error when it is a terminal), write the
+/// JSON to `--out` or standard output and the HTML report to `--report`.
 pub fn certify_command(args: &CertifyArgs) -> anyhow_like::Result {
-    let _ = args;
-    todo!("certificate CLI owner")
+    let bytes = if args.path.as_os_str() == "-" {
+        let mut bytes = Vec::new();
+        std::io::stdin()
+            .read_to_end(&mut bytes)
+            .map_err(|e| format!("cannot read the path from standard input: {e}"))?;
+        bytes
+    } else {
+        std::fs::read(&args.path)
+            .map_err(|e| format!("cannot read {}: {e}", args.path.display()))?
+    };
+    let input = parse_path_input(&bytes).map_err(|e| match &e.field {
+        Some(field) => format!("{}: {} (field `{field}`)", args.path.display(), e.message),
+        None => format!("{}: {}", args.path.display(), e.message),
+    })?;
+    let bar = std::io::stderr().is_terminal().then(|| {
+        let bar = ProgressBar::new(1000);
+        bar.set_style(
+            ProgressStyle::with_template("certifying [{bar:40}] {percent:>3}% {elapsed_precise}")
+                .expect("the template is valid")
+                .progress_chars("=> "),
+        );
+        bar
+    });
+    let progress = BarProgress(bar.clone());
+    let outcome = certify::certify(&input, &progress);
+    if let Some(bar) = &bar {
+        bar.finish_and_clear();
+    }
+    let certificate = outcome.map_err(|e| format!("{}: {e}", args.path.display()))?;
+    let json = serde_json::to_string_pretty(&certificate)?;
+    match &args.out {
+        Some(out) => {
+            std::fs::write(out, json + "\n")
+                .map_err(|e| format!("cannot write {}: {e}", out.display()))?;
+            let s = &certificate.summary;
+            eprintln!(
+                "certificate written to {}: PL {:.4}, Curv {:.4}, {} kink(s), true drift {:.4}, \
+                 resolvent bound {:.4}, Theorem 4.4 bound {:.4}",
+                out.display(),
+                s.pl,
+                s.curv,
+                s.n_kinks,
+                s.true_drift,
+                s.resolvent_bound,
+                s.theorem_bound
+            );
+        }
+        None => {
+            let mut stdout = std::io::stdout().lock();
+            stdout.write_all(json.as_bytes())?;
+            stdout.write_all(b"\n")?;
+            stdout.flush()?;
+        }
+    }
+    if let Some(path) = &args.report {
+        let html = report::render_with(&certificate, &ReportOptions::from_input(&input));
+        std::fs::write(path, html).map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+        eprintln!("report written to {}", path.display());
+    }
+    Ok(())
+}
+
+/// Engine progress onto an indicatif bar (or nowhere when standard error is not a terminal).
+struct BarProgress(Option<ProgressBar>);
+
+impl Progress for BarProgress {
+    fn report(&self, fraction: f64) {
+        if let (Some(bar), true) = (&self.0, fraction.is_finite()) {
+            bar.set_position((fraction.clamp(0.0, 1.0) * 1000.0).round() as u64);
+        }
+    }
 }
 
 /// `htsched example ring`: print the path JSON to standard output.
 pub fn example_command(example: &ExampleCommand) -> anyhow_like::Result {
-    let _ = example;
-    todo!("certificate CLI owner")
+    match example {
+        ExampleCommand::Ring { regime, n, k } => {
+            let path = certify::ring_example((*regime).into(), *n, *k)?;
+            let mut stdout = std::io::stdout().lock();
+            serde_json::to_writer(&mut stdout, &path)?;
+            stdout.write_all(b"\n")?;
+            stdout.flush()?;
+            Ok(())
+        }
+    }
 }
 
 /// CLI commands report errors as text on standard error and exit non-zero.

@@ -1,15 +1,807 @@
 //! The bounded pool that computes certificates off the async runtime (SPEC §2.5).
 //!
-//! CONTRACT (skeleton): the certificate-jobs owner completes this; `new` must stay cheap and
-//! infallible because the server builds it at start-up.
+//! A fixed number of plain `std` threads take jobs from one FIFO queue. Invariants:
+//! - at most `capacity` jobs are *in flight* (queued or running); `submit` refuses past that, so
+//!   memory and CPU stay bounded whatever clients send;
+//! - a job moves `queued → running → done | failed`, never back; progress only grows;
+//! - at most `keep_finished` finished jobs are kept (the oldest finished one is dropped first);
+//! - `delete` of a queued job frees its slot at once; a running job cannot be interrupted (the
+//!   engine has no cancellation point), so it is forgotten at once (later `get`s say unknown)
+//!   while its worker finishes and discards the result. Until then it still counts as in
+//!   flight: it still holds a core.
+//!
+//! `new` only allocates: threads start on the first `submit`, so building the pool at start-up
+//! cannot fail. Dropping the pool stops the workers after their current job. Nothing here knows
+//! about HTTP; metrics arrive through the [`JobObserver`] hook.
 
+use std::collections::{HashMap, VecDeque};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use serde::Serialize;
+use tokio::sync::oneshot;
+
+use super::report::ReportOptions;
+use super::{Certificate, CertifyError, PathInput, Progress};
+
+/// Finished jobs kept when nobody says otherwise (the config's default `keep_finished`).
+pub const DEFAULT_KEEP_FINISHED: usize = 256;
+
+/// The work of one job: compute a certificate, reporting progress.
+pub type Task = Box<dyn FnOnce(&dyn Progress) -> super::Result<Certificate> + Send + 'static>;
+
+/// Where a job is in its life.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    Queued,
+    Running,
+    Done,
+    Failed,
+}
+
+impl JobStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Done => "done",
+            JobStatus::Failed => "failed",
+        }
+    }
+
+    pub fn is_finished(self) -> bool {
+        matches!(self, JobStatus::Done | JobStatus::Failed)
+    }
+}
+
+/// How a job left the pool, for the `certificates_total{status}` counter.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum JobOutcome {
+    Done,
+    Failed,
+    /// Deleted while queued or running; its result (if any) was discarded.
+    Cancelled,
+    /// Refused at submission because the pool was full.
+    Refused,
+}
+
+impl JobOutcome {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobOutcome::Done => "done",
+            JobOutcome::Failed => "failed",
+            JobOutcome::Cancelled => "cancelled",
+            JobOutcome::Refused => "refused",
+        }
+    }
+}
+
+/// Why a job failed, kept as data (the engine's error is not `Clone`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct JobFailure {
+    /// `invalid_input`, `unsupported`, `numerical` or `internal` (the engine panicked).
+    pub code: &'static str,
+    pub message: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+}
+
+impl From<CertifyError> for JobFailure {
+    fn from(error: CertifyError) -> Self {
+        let message = error.to_string();
+        match error {
+            CertifyError::InvalidInput { field, .. } => JobFailure {
+                code: "invalid_input",
+                message,
+                field: Some(field),
+            },
+            CertifyError::Unsupported { .. } => JobFailure {
+                code: "unsupported",
+                message,
+                field: None,
+            },
+            CertifyError::Numerical { .. } => JobFailure {
+                code: "numerical",
+                message,
+                field: None,
+            },
+        }
+    }
+}
+
+/// A consistent copy of one job's state. The certificate is shared, not copied.
+#[derive(Clone, Debug)]
+pub struct JobSnapshot {
+    pub id: String,
+    pub status: JobStatus,
+    /// In [0, 1]; exactly 1 once done.
+    pub progress: f64,
+    /// Unix time in milliseconds.
+    pub submitted_ms: u64,
+    pub started_ms: Option<u64>,
+    pub finished_ms: Option<u64>,
+    pub error: Option<JobFailure>,
+    pub result: Option<Arc<Certificate>>,
+    /// What the report needs beyond the certificate (taken from the input at submission).
+    pub report: ReportOptions,
+}
+
+/// Refusals of [`JobQueue::submit`].
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum JobError {
+    #[error(
+        "the certificate pool is full: {in_flight} of {capacity} jobs are queued or running; \
+         retry when one has finished"
+    )]
+    QueueFull { capacity: usize, in_flight: usize },
+    #[error("could not start a certificate worker thread: {message}")]
+    WorkerSpawn { message: String },
+}
+
+/// Hooks for metrics: called with the pool's lock released, from any thread.
+pub trait JobObserver: Send + Sync {
+    /// Jobs queued or running after a change.
+    fn in_flight(&self, jobs: usize);
+    /// A job left the pool; `seconds` is its compute time when it ran to the end.
+    fn outcome(&self, outcome: JobOutcome, seconds: Option<f64>);
+}
+
+/// The pool. Cheap to build; share it behind an `Arc`.
 pub struct JobQueue {
+    /// Worker threads (at least 1).
     pub workers: usize,
+    /// Jobs queued or running at most (at least 1).
     pub capacity: usize,
+    shared: Arc<Shared>,
+}
+
+struct Shared {
+    state: Mutex<State>,
+    /// Signalled when a job is queued or the pool shuts down.
+    work: Condvar,
+    keep_finished: AtomicUsize,
+    observer: OnceLock<Arc<dyn JobObserver>>,
+}
+
+#[derive(Default)]
+struct State {
+    jobs: HashMap<String, Job>,
+    queue: VecDeque<String>,
+    /// Finished job ids, oldest first (the eviction order).
+    finished: VecDeque<String>,
+    /// Jobs on a worker right now, including deleted ones still computing.
+    running: usize,
+    workers_started: usize,
+    shutdown: bool,
+}
+
+impl State {
+    fn in_flight(&self) -> usize {
+        self.queue.len() + self.running
+    }
+}
+
+struct Job {
+    status: JobStatus,
+    progress: Arc<AtomicProgress>,
+    submitted_ms: u64,
+    started_ms: Option<u64>,
+    finished_ms: Option<u64>,
+    error: Option<JobFailure>,
+    result: Option<Arc<Certificate>>,
+    task: Option<Task>,
+    /// The submitter's span, so the worker's log lines nest under the request that asked.
+    span: tracing::Span,
+    waiters: Vec<oneshot::Sender<JobSnapshot>>,
+    report: ReportOptions,
+}
+
+impl Job {
+    fn snapshot(&self, id: &str) -> JobSnapshot {
+        JobSnapshot {
+            id: id.to_owned(),
+            status: self.status,
+            progress: self.progress.get(),
+            submitted_ms: self.submitted_ms,
+            started_ms: self.started_ms,
+            finished_ms: self.finished_ms,
+            error: self.error.clone(),
+            result: self.result.clone(),
+            report: self.report.clone(),
+        }
+    }
+}
+
+/// Progress as the bits of an `f64` in [0, 1]. For non-negative floats the bit patterns order
+/// like the numbers, so `fetch_max` on the bits keeps progress monotone without a lock.
+struct AtomicProgress(AtomicU64);
+
+impl AtomicProgress {
+    fn new() -> Self {
+        AtomicProgress(AtomicU64::new(0f64.to_bits()))
+    }
+
+    fn get(&self) -> f64 {
+        f64::from_bits(self.0.load(Ordering::Relaxed))
+    }
+
+    fn raise_to(&self, fraction: f64) {
+        if fraction.is_finite() {
+            let fraction = fraction.clamp(0.0, 1.0);
+            self.0.fetch_max(fraction.to_bits(), Ordering::Relaxed);
+        }
+    }
+}
+
+impl Progress for AtomicProgress {
+    fn report(&self, fraction: f64) {
+        self.raise_to(fraction);
+    }
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
 }
 
 impl JobQueue {
+    /// A pool of `workers` threads admitting `capacity` jobs in flight (both raised to 1 if 0).
+    /// Allocates only; threads start with the first job.
     pub fn new(workers: usize, capacity: usize) -> Self {
-        JobQueue { workers, capacity }
+        JobQueue {
+            workers: workers.max(1),
+            capacity: capacity.max(1),
+            shared: Arc::new(Shared {
+                state: Mutex::new(State::default()),
+                work: Condvar::new(),
+                keep_finished: AtomicUsize::new(DEFAULT_KEEP_FINISHED),
+                observer: OnceLock::new(),
+            }),
+        }
+    }
+
+    /// Builder form of [`JobQueue::set_keep_finished`].
+    pub fn with_keep_finished(self, keep_finished: usize) -> Self {
+        self.set_keep_finished(keep_finished);
+        self
+    }
+
+    /// Keep at most `keep_finished` finished jobs (older ones are dropped at the next finish).
+    pub fn set_keep_finished(&self, keep_finished: usize) {
+        self.shared
+            .keep_finished
+            .store(keep_finished, Ordering::Relaxed);
+    }
+
+    pub fn keep_finished(&self) -> usize {
+        self.shared.keep_finished.load(Ordering::Relaxed)
+    }
+
+    /// Install the metrics hook; the first one installed stays (returns whether this one did).
+    pub fn set_observer(&self, observer: Arc<dyn JobObserver>) -> bool {
+        self.shared.observer.set(observer).is_ok()
+    }
+
+    /// Queue the certificate of `input` (validate it first: the job reports the engine's error
+    /// as a failure, not as a refusal).
+    pub fn submit(&self, input: PathInput) -> Result<JobSnapshot, JobError> {
+        let report = ReportOptions::from_input(&input);
+        self.submit_task_with(
+            Box::new(move |progress| super::certify(&input, progress)),
+            report,
+        )
+    }
+
+    /// Queue any task (the pool does not care what computes the certificate).
+    pub fn submit_task(&self, task: Task) -> Result<JobSnapshot, JobError> {
+        self.submit_task_with(task, ReportOptions::default())
+    }
+
+    /// Queue a task with the report options to keep beside its result.
+    pub fn submit_task_with(
+        &self,
+        task: Task,
+        report: ReportOptions,
+    ) -> Result<JobSnapshot, JobError> {
+        let (snapshot, in_flight) = {
+            let mut state = self.lock();
+            let in_flight = state.in_flight();
+            if in_flight >= self.capacity {
+                drop(state);
+                self.notify_outcome(JobOutcome::Refused, None);
+                return Err(JobError::QueueFull {
+                    capacity: self.capacity,
+                    in_flight,
+                });
+            }
+            self.start_workers(&mut state)?;
+            let id = uuid::Uuid::new_v4().to_string();
+            let job = Job {
+                status: JobStatus::Queued,
+                progress: Arc::new(AtomicProgress::new()),
+                submitted_ms: now_ms(),
+                started_ms: None,
+                finished_ms: None,
+                error: None,
+                result: None,
+                task: Some(task),
+                span: tracing::Span::current(),
+                waiters: Vec::new(),
+                report,
+            };
+            let snapshot = job.snapshot(&id);
+            state.jobs.insert(id.clone(), job);
+            state.queue.push_back(id);
+            (snapshot, state.in_flight())
+        };
+        tracing::info!(job = %snapshot.id, in_flight, "certificate job queued");
+        self.shared.work.notify_one();
+        self.notify_in_flight(in_flight);
+        Ok(snapshot)
+    }
+
+    /// The job's current state, or `None` if unknown (never submitted, deleted or dropped).
+    pub fn get(&self, id: &str) -> Option<JobSnapshot> {
+        let state = self.lock();
+        state.jobs.get(id).map(|job| job.snapshot(id))
+    }
+
+    /// Forget a job. A queued one never runs; a running one finishes on its worker and its
+    /// result is discarded. Returns false if the job was unknown.
+    pub fn delete(&self, id: &str) -> bool {
+        let (removed, in_flight) = {
+            let mut state = self.lock();
+            let Some(job) = state.jobs.remove(id) else {
+                return false;
+            };
+            match job.status {
+                JobStatus::Queued => state.queue.retain(|queued| queued != id),
+                JobStatus::Done | JobStatus::Failed => state.finished.retain(|done| done != id),
+                // The worker finds the job gone when it finishes.
+                JobStatus::Running => {}
+            }
+            (job, state.in_flight())
+        };
+        if removed.status == JobStatus::Queued {
+            self.notify_outcome(JobOutcome::Cancelled, None);
+        }
+        self.notify_in_flight(in_flight);
+        // Waiters see their channel closed: the job is gone.
+        drop(removed);
+        true
+    }
+
+    /// A channel that yields the job's snapshot once it is finished (at once if it already
+    /// is). `None` if the job is unknown. Works from async code without blocking a thread.
+    pub fn subscribe(&self, id: &str) -> Option<oneshot::Receiver<JobSnapshot>> {
+        let mut state = self.lock();
+        let job = state.jobs.get_mut(id)?;
+        let (tx, rx) = oneshot::channel();
+        if job.status.is_finished() {
+            let _ = tx.send(job.snapshot(id));
+        } else {
+            job.waiters.push(tx);
+        }
+        Some(rx)
+    }
+
+    /// Jobs queued or running now.
+    pub fn in_flight(&self) -> usize {
+        self.lock().in_flight()
+    }
+
+    /// Jobs known to the pool (in flight and kept finished ones).
+    pub fn len(&self) -> usize {
+        self.lock().jobs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State> {
+        lock(&self.shared)
+    }
+
+    fn start_workers(&self, state: &mut State) -> Result<(), JobError> {
+        while state.workers_started < self.workers {
+            let shared = Arc::clone(&self.shared);
+            std::thread::Builder::new()
+                .name(format!("htsched-cert-{}", state.workers_started))
+                .spawn(move || worker(shared))
+                .map_err(|e| JobError::WorkerSpawn {
+                    message: e.to_string(),
+                })?;
+            state.workers_started += 1;
+        }
+        Ok(())
+    }
+
+    fn notify_in_flight(&self, jobs: usize) {
+        if let Some(observer) = self.shared.observer.get() {
+            observer.in_flight(jobs);
+        }
+    }
+
+    fn notify_outcome(&self, outcome: JobOutcome, seconds: Option<f64>) {
+        if let Some(observer) = self.shared.observer.get() {
+            observer.outcome(outcome, seconds);
+        }
+    }
+}
+
+impl Drop for JobQueue {
+    fn drop(&mut self) {
+        let mut state = self.lock();
+        state.shutdown = true;
+        // Queued jobs will never run; dropping them closes their waiters' channels.
+        for id in std::mem::take(&mut state.queue) {
+            state.jobs.remove(&id);
+        }
+        drop(state);
+        self.shared.work.notify_all();
+    }
+}
+
+/// A poisoned lock only means a thread panicked while holding it; every update below leaves the
+/// state consistent before anything can panic, so carry on with it.
+fn lock(shared: &Shared) -> MutexGuard<'_, State> {
+    shared
+        .state
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+fn worker(shared: Arc<Shared>) {
+    loop {
+        let (id, task, progress, span) = {
+            let mut state = lock(&shared);
+            loop {
+                if state.shutdown {
+                    return;
+                }
+                if let Some(id) = state.queue.pop_front() {
+                    let job = state
+                        .jobs
+                        .get_mut(&id)
+                        .expect("a queued id names a kept job");
+                    job.status = JobStatus::Running;
+                    job.started_ms = Some(now_ms());
+                    let task = job.task.take().expect("a queued job still has its task");
+                    let picked = (id.clone(), task, job.progress.clone(), job.span.clone());
+                    state.running += 1;
+                    break picked;
+                }
+                state = shared
+                    .work
+                    .wait(state)
+                    .unwrap_or_else(|poisoned| poisoned.into_inner());
+            }
+        };
+        let job_span = tracing::info_span!(parent: &span, "certificate_job", job = %id);
+        let started = Instant::now();
+        let outcome = job_span.in_scope(|| {
+            tracing::info!("certificate job started");
+            catch_unwind(AssertUnwindSafe(|| task(progress.as_ref())))
+        });
+        let seconds = started.elapsed().as_secs_f64();
+        let (result, error) = match outcome {
+            Ok(Ok(certificate)) => (Some(Arc::new(certificate)), None),
+            Ok(Err(error)) => (None, Some(JobFailure::from(error))),
+            Err(panic) => {
+                let detail = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| (*s).to_owned())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "non-string panic".to_owned());
+                job_span.in_scope(|| tracing::error!(%detail, "certificate engine panicked"));
+                (
+                    None,
+                    Some(JobFailure {
+                        code: "internal",
+                        message: "internal error in the certificate engine (see the server log)"
+                            .to_owned(),
+                        field: None,
+                    }),
+                )
+            }
+        };
+        let keep = shared.keep_finished.load(Ordering::Relaxed);
+        let (outcome, waiters, snapshot, in_flight) = {
+            let mut state = lock(&shared);
+            state.running -= 1;
+            match state.jobs.get_mut(&id) {
+                None => (JobOutcome::Cancelled, Vec::new(), None, state.in_flight()),
+                Some(job) => {
+                    let outcome = if result.is_some() {
+                        progress.raise_to(1.0);
+                        job.status = JobStatus::Done;
+                        JobOutcome::Done
+                    } else {
+                        job.status = JobStatus::Failed;
+                        JobOutcome::Failed
+                    };
+                    job.finished_ms = Some(now_ms());
+                    job.result = result;
+                    job.error = error;
+                    let waiters = std::mem::take(&mut job.waiters);
+                    let snapshot = job.snapshot(&id);
+                    state.finished.push_back(id.clone());
+                    while state.finished.len() > keep {
+                        if let Some(oldest) = state.finished.pop_front() {
+                            state.jobs.remove(&oldest);
+                        }
+                    }
+                    (outcome, waiters, Some(snapshot), state.in_flight())
+                }
+            }
+        };
+        job_span.in_scope(|| {
+            tracing::info!(
+                outcome = outcome.as_str(),
+                seconds,
+                "certificate job finished"
+            );
+        });
+        if let Some(snapshot) = snapshot {
+            for waiter in waiters {
+                let _ = waiter.send(snapshot.clone());
+            }
+        }
+        if let Some(observer) = shared.observer.get() {
+            observer.outcome(outcome, Some(seconds));
+            observer.in_flight(in_flight);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::certify::report::fixture;
+    use std::sync::mpsc;
+    use std::time::Duration;
+
+    /// A task that reports progress and then blocks until the test releases it.
+    fn gated(release: mpsc::Receiver<()>, reported: mpsc::Sender<()>) -> Task {
+        Box::new(move |progress| {
+            progress.report(0.25);
+            let _ = reported.send(());
+            let _ = release.recv();
+            progress.report(0.75);
+            Ok(fixture::certificate())
+        })
+    }
+
+    fn instant_ok() -> Task {
+        Box::new(|_| Ok(fixture::certificate()))
+    }
+
+    fn wait_until(mut done: impl FnMut() -> bool) {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !done() {
+            assert!(Instant::now() < deadline, "condition not reached in 10 s");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn finished(queue: &JobQueue, id: &str) -> JobSnapshot {
+        let rx = queue.subscribe(id).expect("job is known");
+        rx.blocking_recv().expect("job finishes")
+    }
+
+    #[derive(Default)]
+    struct Recorder {
+        outcomes: Mutex<Vec<&'static str>>,
+        depth: AtomicUsize,
+    }
+    impl JobObserver for Recorder {
+        fn in_flight(&self, jobs: usize) {
+            self.depth.store(jobs, Ordering::SeqCst);
+        }
+        fn outcome(&self, outcome: JobOutcome, _seconds: Option<f64>) {
+            self.outcomes.lock().unwrap().push(outcome.as_str());
+        }
+    }
+
+    #[test]
+    fn a_job_goes_from_queued_through_running_to_done_with_growing_progress() {
+        let queue = JobQueue::new(1, 4);
+        let (release, gate) = mpsc::channel();
+        let (reported, started) = mpsc::channel();
+        let job = queue.submit_task(gated(gate, reported)).unwrap();
+        assert_eq!(job.status, JobStatus::Queued);
+        assert_eq!(job.progress, 0.0);
+        started.recv().unwrap();
+        let running = queue.get(&job.id).unwrap();
+        assert_eq!(running.status, JobStatus::Running);
+        assert_eq!(running.progress, 0.25);
+        assert!(running.started_ms.is_some() && running.finished_ms.is_none());
+        release.send(()).unwrap();
+        let done = finished(&queue, &job.id);
+        assert_eq!(done.status, JobStatus::Done);
+        assert_eq!(done.progress, 1.0);
+        assert!(done.result.is_some() && done.error.is_none());
+        assert!(done.submitted_ms <= done.started_ms.unwrap());
+        assert!(done.started_ms.unwrap() <= done.finished_ms.unwrap());
+        assert_eq!(queue.in_flight(), 0);
+    }
+
+    #[test]
+    fn the_pool_refuses_past_its_capacity_and_accepts_again_once_it_drains() {
+        let queue = JobQueue::new(1, 2);
+        let recorder = Arc::new(Recorder::default());
+        assert!(queue.set_observer(recorder.clone()));
+        let (release, gate) = mpsc::channel();
+        let (reported, started) = mpsc::channel();
+        let first = queue.submit_task(gated(gate, reported)).unwrap();
+        started.recv().unwrap();
+        let second = queue.submit_task(instant_ok()).unwrap();
+        assert_eq!(queue.get(&second.id).unwrap().status, JobStatus::Queued);
+        assert_eq!(recorder.depth.load(Ordering::SeqCst), 2);
+        let refused = queue.submit_task(instant_ok()).unwrap_err();
+        assert_eq!(
+            refused,
+            JobError::QueueFull {
+                capacity: 2,
+                in_flight: 2
+            }
+        );
+        release.send(()).unwrap();
+        finished(&queue, &first.id);
+        finished(&queue, &second.id);
+        wait_until(|| queue.in_flight() == 0);
+        let third = queue.submit_task(instant_ok()).unwrap();
+        assert_eq!(finished(&queue, &third.id).status, JobStatus::Done);
+        wait_until(|| recorder.outcomes.lock().unwrap().len() == 4);
+        let mut outcomes = recorder.outcomes.lock().unwrap().clone();
+        outcomes.sort_unstable();
+        assert_eq!(outcomes, ["done", "done", "done", "refused"]);
+    }
+
+    #[test]
+    fn an_engine_error_fails_the_job_with_the_field_named() {
+        let queue = JobQueue::new(1, 1);
+        let job = queue
+            .submit_task(Box::new(|_| {
+                Err(CertifyError::InvalidInput {
+                    field: "path.knots[1].tau".into(),
+                    message: "τ must increase".into(),
+                })
+            }))
+            .unwrap();
+        let failed = finished(&queue, &job.id);
+        assert_eq!(failed.status, JobStatus::Failed);
+        assert!(failed.result.is_none());
+        let error = failed.error.unwrap();
+        assert_eq!(error.code, "invalid_input");
+        assert_eq!(error.field.as_deref(), Some("path.knots[1].tau"));
+        assert!(error.message.contains("τ must increase"));
+    }
+
+    #[test]
+    fn a_panicking_engine_fails_the_job_and_the_worker_keeps_serving() {
+        let queue = JobQueue::new(1, 1);
+        let job = queue
+            .submit_task(Box::new(|_| panic!("engine bug")))
+            .unwrap();
+        let failed = finished(&queue, &job.id);
+        assert_eq!(failed.status, JobStatus::Failed);
+        assert_eq!(failed.error.unwrap().code, "internal");
+        wait_until(|| queue.in_flight() == 0);
+        let next = queue.submit_task(instant_ok()).unwrap();
+        assert_eq!(finished(&queue, &next.id).status, JobStatus::Done);
+    }
+
+    #[test]
+    fn deleting_a_queued_job_frees_its_slot_and_it_never_runs() {
+        let queue = JobQueue::new(1, 2);
+        let (release, gate) = mpsc::channel();
+        let (reported, started) = mpsc::channel();
+        let first = queue.submit_task(gated(gate, reported)).unwrap();
+        started.recv().unwrap();
+        let ran = Arc::new(AtomicUsize::new(0));
+        let ran_in_task = ran.clone();
+        let queued = queue
+            .submit_task(Box::new(move |_| {
+                ran_in_task.fetch_add(1, Ordering::SeqCst);
+                Ok(fixture::certificate())
+            }))
+            .unwrap();
+        let waiter = queue.subscribe(&queued.id).unwrap();
+        assert!(queue.delete(&queued.id));
+        assert!(queue.get(&queued.id).is_none());
+        assert!(
+            waiter.blocking_recv().is_err(),
+            "the waiter learns it is gone"
+        );
+        assert_eq!(queue.in_flight(), 1);
+        assert!(!queue.delete(&queued.id), "a second delete finds nothing");
+        release.send(()).unwrap();
+        finished(&queue, &first.id);
+        assert_eq!(ran.load(Ordering::SeqCst), 0);
+    }
+
+    #[test]
+    fn deleting_a_running_job_discards_its_result_but_keeps_its_slot_until_it_stops() {
+        let queue = JobQueue::new(1, 1);
+        let recorder = Arc::new(Recorder::default());
+        queue.set_observer(recorder.clone());
+        let (release, gate) = mpsc::channel();
+        let (reported, started) = mpsc::channel();
+        let job = queue.submit_task(gated(gate, reported)).unwrap();
+        started.recv().unwrap();
+        assert!(queue.delete(&job.id));
+        assert!(queue.get(&job.id).is_none());
+        assert!(matches!(
+            queue.submit_task(instant_ok()),
+            Err(JobError::QueueFull { .. })
+        ));
+        release.send(()).unwrap();
+        wait_until(|| queue.in_flight() == 0);
+        assert!(queue.get(&job.id).is_none(), "the result was discarded");
+        assert!(queue.is_empty());
+        wait_until(|| recorder.outcomes.lock().unwrap().contains(&"cancelled"));
+    }
+
+    #[test]
+    fn only_the_newest_finished_jobs_are_kept() {
+        let queue = JobQueue::new(1, 1).with_keep_finished(2);
+        let ids: Vec<String> = (0..4)
+            .map(|_| {
+                let job = queue.submit_task(instant_ok()).unwrap();
+                finished(&queue, &job.id);
+                wait_until(|| queue.in_flight() == 0);
+                job.id
+            })
+            .collect();
+        assert!(queue.get(&ids[0]).is_none());
+        assert!(queue.get(&ids[1]).is_none());
+        assert_eq!(queue.get(&ids[2]).unwrap().status, JobStatus::Done);
+        assert_eq!(queue.get(&ids[3]).unwrap().status, JobStatus::Done);
+        assert_eq!(queue.len(), 2);
+    }
+
+    #[test]
+    fn several_workers_run_jobs_at_the_same_time() {
+        let queue = JobQueue::new(2, 2);
+        let (release_a, gate_a) = mpsc::channel();
+        let (release_b, gate_b) = mpsc::channel();
+        let (reported, started) = mpsc::channel();
+        let a = queue.submit_task(gated(gate_a, reported.clone())).unwrap();
+        let b = queue.submit_task(gated(gate_b, reported)).unwrap();
+        // Both report before either is released: they run concurrently.
+        started.recv_timeout(Duration::from_secs(10)).unwrap();
+        started.recv_timeout(Duration::from_secs(10)).unwrap();
+        release_a.send(()).unwrap();
+        release_b.send(()).unwrap();
+        assert_eq!(finished(&queue, &a.id).status, JobStatus::Done);
+        assert_eq!(finished(&queue, &b.id).status, JobStatus::Done);
+    }
+
+    #[test]
+    fn progress_never_goes_back_and_ignores_nonsense() {
+        let progress = AtomicProgress::new();
+        progress.report(0.5);
+        progress.report(0.2);
+        assert_eq!(progress.get(), 0.5);
+        progress.report(f64::NAN);
+        progress.report(-3.0);
+        assert_eq!(progress.get(), 0.5);
+        progress.report(7.0);
+        assert_eq!(progress.get(), 1.0);
+    }
+
+    #[test]
+    fn zero_workers_or_capacity_are_raised_to_one_so_jobs_still_run() {
+        let queue = JobQueue::new(0, 0);
+        assert_eq!((queue.workers, queue.capacity), (1, 1));
+        let job = queue.submit_task(instant_ok()).unwrap();
+        assert_eq!(finished(&queue, &job.id).status, JobStatus::Done);
     }
 }

@@ -9,6 +9,7 @@ pub mod error;
 pub mod input;
 pub mod jobs;
 pub mod output;
+pub mod report;
 
 pub use error::{CertifyError, Result};
 pub use input::{
