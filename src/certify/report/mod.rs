@@ -609,11 +609,12 @@ fn figure_tubes(html: &mut String, cert: &Certificate) {
             opacity: 1.0,
             title: None,
         });
-        figure.mark(Mark::Text {
+        figure.labels.push(Mark::Text {
             x: t1,
             y: bottom + 0.1,
+            dx: 8.0,
             text: format!(
-                "  cov {} · eff {}",
+                "cov {} · eff {}",
                 percent(tube.coverage),
                 fmt_num(tube.efficiency)
             ),
@@ -914,6 +915,61 @@ mod tests {
         }
     }
 
+    /// Any float the engine could emit, weighted towards the awkward ones.
+    fn any_value() -> impl proptest::strategy::Strategy<Value = f64> {
+        use proptest::prelude::*;
+        prop_oneof![
+            4 => -1e3f64..1e3,
+            1 => Just(0.0),
+            1 => Just(f64::NAN),
+            1 => Just(f64::INFINITY),
+            1 => Just(f64::NEG_INFINITY),
+            1 => Just(1e-300),
+            1 => Just(1e300),
+        ]
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        #[test]
+        fn any_numbers_give_four_figures_with_finite_coordinates(
+            values in proptest::collection::vec(any_value(), 40),
+        ) {
+            let mut cert = fixture::certificate();
+            let mut v = values.into_iter().cycle();
+            let mut next = move || v.next().unwrap();
+            for p in &mut cert.points {
+                p.tau = next();
+                p.gap = next();
+                p.speed = next();
+                p.speed_bound_resolvent = next();
+                p.speed_bound_lemma = next();
+            }
+            for i in cert.prefixes.iter_mut().chain(&mut cert.segments) {
+                i.tau1 = next();
+                i.theorem_bound = next();
+                i.true_drift = next();
+            }
+            for t in &mut cert.tubes {
+                t.lower = next();
+                t.upper = next();
+                t.origin = next();
+            }
+            cert.kinks[0].tau = next();
+            cert.regular_intervals[0] = [next(), next()];
+            cert.summary.true_drift = next();
+            let html = render(&cert);
+            proptest::prop_assert_eq!(svg_count(&html), 4);
+            for piece in html.split("=\"").skip(1) {
+                let value = piece.split('"').next().unwrap();
+                proptest::prop_assert!(
+                    !value.contains("NaN") && !value.contains("inf"),
+                    "non-finite attribute {}", value
+                );
+            }
+        }
+    }
+
     #[test]
     fn coordinates_stay_finite_for_a_fine_path() {
         assert_finite_coordinates(&render(&fixture::certificate()));
@@ -954,8 +1010,8 @@ mod tests {
         );
         assert!(given.contains("ξ = 0.01"));
         let inferred = render(&cert);
-        // The smallest regular gap of the fixture is at τ = 0.5625: 0.5·0.0375.
-        assert!(inferred.contains("ξ ≤ 0.01875 (inferred)"));
+        // The smallest regular gap of the fixture is at τ = 0.625: 0.5·0.025.
+        assert!(inferred.contains("ξ ≤ 0.0125 (inferred)"));
     }
 
     #[test]

@@ -257,10 +257,12 @@ pub enum Mark {
         opacity: f64,
         title: Option<String>,
     },
-    /// Text anchored at a data point (`anchor` is `start`, `middle` or `end`).
+    /// Text anchored at a data point (`anchor` is `start`, `middle` or `end`), shifted right
+    /// by `dx` pixels.
     Text {
         x: f64,
         y: f64,
+        dx: f64,
         text: String,
         anchor: &'static str,
         size: f64,
@@ -285,6 +287,8 @@ pub struct Figure {
     pub x: Axis,
     pub y: Axis,
     pub marks: Vec<Mark>,
+    /// Marks drawn without clipping to the plot area (labels in the margins).
+    pub labels: Vec<Mark>,
     pub legend: Vec<(Swatch, String)>,
 }
 
@@ -309,6 +313,7 @@ impl Figure {
             x,
             y,
             marks: Vec::new(),
+            labels: Vec::new(),
             legend: Vec::new(),
         }
     }
@@ -418,6 +423,9 @@ impl Figure {
             hidden += self.render_mark(&mut s, mark);
         }
         s.push_str("</g>");
+        for mark in &self.labels {
+            hidden += self.render_mark(&mut s, mark);
+        }
         // Axes labels and title.
         let _ = write!(
             s,
@@ -626,6 +634,7 @@ impl Figure {
             Mark::Text {
                 x,
                 y,
+                dx,
                 text,
                 anchor,
                 size,
@@ -636,7 +645,7 @@ impl Figure {
                 let _ = write!(
                     s,
                     r#"<text x="{}" y="{}" text-anchor="{anchor}" font-size="{}">{}</text>"#,
-                    c(self.px(*x)),
+                    c(self.px(*x) + dx),
                     c(self.py(*y)),
                     c(*size),
                     escape(text)
@@ -707,8 +716,8 @@ mod tests {
     #[test]
     fn linear_ticks_are_round_numbers_inside_the_range() {
         let axis = Axis::exact(0.0, 1.0, "τ");
-        let ticks: Vec<f64> = axis.tick_values().into_iter().map(|t| t.0).collect();
-        assert_eq!(ticks, [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]);
+        let ticks: Vec<String> = axis.tick_values().into_iter().map(|t| t.1).collect();
+        assert_eq!(ticks, ["0", "0.2", "0.4", "0.6", "0.8", "1"]);
         let axis = Axis::exact(-3.0, 7.0, "x");
         assert!(axis
             .tick_values()
