@@ -83,6 +83,9 @@ pub struct CertifyOptions {
     pub directions: Option<Vec<DirectionInput>>,
     #[serde(default)]
     pub include_q: bool,
+    /// A gap constraint h_s = gap_s − ξ is active in the cone when |h_s| ≤ this (default ξ).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cone_tolerance: Option<f64>,
 }
 
 /// One direction of the multi-parameter embedding (SPEC §2.4).

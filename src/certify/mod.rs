@@ -5,10 +5,19 @@
 //! CONTRACT (skeleton): `input`, `output`, `error` types and the entry points below are fixed;
 //! the engine owner implements them and may add fields and modules, but renames none.
 
+mod dual_norm_shim;
+pub mod ellipsoid;
+pub mod engine;
 pub mod error;
+pub mod geometry;
 pub mod input;
 pub mod jobs;
+pub mod options;
 pub mod output;
+pub mod path;
+pub mod solver;
+pub mod testing;
+pub mod tubes;
 
 pub use error::{CertifyError, Result};
 pub use input::{
@@ -34,14 +43,12 @@ impl Progress for NoProgress {
 /// Validate the input (naming the failing τ, state, action and field) and compute the whole
 /// certificate. CPU-bound: call from a blocking thread, never from the async runtime.
 pub fn certify(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
-    let _ = (input, progress);
-    todo!("certify engine")
+    engine::run(input, progress)
 }
 
 /// Validate only (cheap): used by the API to answer 400/422 before queueing a job.
 pub fn validate(input: &PathInput) -> Result<()> {
-    let _ = input;
-    todo!("certify engine")
+    engine::validate(input)
 }
 
 /// Regimes of the paper's ring example (App. F).

@@ -21,6 +21,13 @@ pub struct Certificate {
     /// Q*_τ at every evaluation point (only with `include_q`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q: Option<Vec<Vec<Vec<f64>>>>,
+    /// Intervals of the irregular region {g < ξ} that contain no switch of π*.
+    #[serde(default)]
+    pub irregular_without_switch: Vec<[f64; 2]>,
+    /// Anything the engine found that a user must know: a bound below the true drift, a tube
+    /// point beyond ε, a certified gap-safe set leaving the regular region. Never hidden.
+    #[serde(default)]
+    pub findings: Vec<String>,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -35,6 +42,57 @@ pub struct Meta {
     pub gamma: f64,
     pub n_states: usize,
     pub n_actions: usize,
+    /// `"derived"` (sup over solved points of max(Lip_d(V*), ½ osc V*)) or `"option"`.
+    #[serde(default)]
+    pub lipschitz_source: String,
+    #[serde(default)]
+    pub interpolation: String,
+    #[serde(default)]
+    pub grid: usize,
+    /// Sub-cells per grid cell used for tubes, ∫v, ∫κ and kink detection.
+    #[serde(default)]
+    pub refine: usize,
+    /// Why `refine` has this value (`"option"` or the default rule for this S).
+    #[serde(default)]
+    pub refine_source: String,
+    #[serde(default)]
+    pub tolerances: Tolerances,
+    #[serde(default)]
+    pub solver: SolverMeta,
+}
+
+/// Tolerances the engine used.
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+pub struct Tolerances {
+    /// accepted relative residual ‖b − Ax‖∞/(‖b‖∞+‖x‖∞) of each linear solve
+    pub linear_solve: f64,
+    /// ties between actions (relative)
+    pub tie: f64,
+    /// bisection width on τ for kinks and ξ-crossings
+    pub bisection: f64,
+    /// row sums of the input kernels
+    pub row_sum: f64,
+}
+
+/// Solver work counters.
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+pub struct SolverMeta {
+    /// MDP solves (policy iteration runs)
+    pub solves: usize,
+    pub policy_iterations: usize,
+    pub linear_solves: usize,
+    pub factorizations: usize,
+    /// preconditioned correction sweeps (module `solver`)
+    pub sweeps: usize,
+    /// worst accepted relative linear residual
+    pub max_linear_residual: f64,
+    /// solves accepted above the tight tolerance (but ≤ 1e-9)
+    pub loose_solves: usize,
+    /// evaluation nodes (grid, refinement, kink and crossing brackets, origins)
+    pub nodes: usize,
+    /// "dense LU (faer partial_piv_lu)" or "sparse LU (faer, SymbolicLu reused)", each as a
+    /// preconditioner with certified residuals
+    pub method: String,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -59,6 +117,9 @@ pub struct PointReport {
     pub speed_bound_lemma: f64,
     pub curvature: f64,
     pub regular: bool,
+    /// A valid bound on κ_τ: (‖r''‖∞ + γL_s sup‖P''‖_{W1*} + 2γ sup‖P'‖₁·v̄_res)/(1−γ).
+    #[serde(default)]
+    pub curvature_bound: f64,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -68,6 +129,12 @@ pub struct KinkReport {
     pub from_action: usize,
     pub to_action: usize,
     pub phi: f64,
+    /// Every (state, from, to) that switches at this τ.
+    #[serde(default)]
+    pub changes: Vec<[usize; 3]>,
+    /// The half-width ε_i of its Φ window.
+    #[serde(default)]
+    pub window: f64,
 }
 
 /// One interval of the path: a segment between knots, or a prefix from the first knot.
@@ -94,6 +161,9 @@ pub struct TubeReport {
     pub upper: f64,
     pub coverage: f64,
     pub efficiency: f64,
+    /// False when the origin is not in the regular region (then lower = upper = origin).
+    #[serde(default)]
+    pub regular_origin: bool,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -114,6 +184,16 @@ pub struct EllipsoidReport {
     pub axes: Vec<Vec<f64>>,
     pub radii: Vec<f64>,
     pub trace_hutchinson: f64,
+    /// ε of the radii (the first tube ε).
+    #[serde(default)]
+    pub epsilon: f64,
+    /// Axes with a zero eigenvalue: their radius is the sentinel 1e300.
+    #[serde(default)]
+    pub unbounded: Vec<bool>,
+    #[serde(default)]
+    pub trace_exact: f64,
+    #[serde(default)]
+    pub hutchinson_probes: usize,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -128,6 +208,9 @@ pub struct ActiveConstraint {
     pub best: usize,
     pub second: usize,
     pub normal: Vec<f64>,
+    /// h_s = Q(s,a*) − Q(s,a₂) − ξ
+    #[serde(default)]
+    pub slack: f64,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]

@@ -1,0 +1,25 @@
+//! Dumps one of the deterministic benchmark paths as JSON on standard output, so the numpy/scipy
+//! reference script solves exactly the same MDPs:
+//! `cargo run --release --example make_path -- dense SEED S A KNOTS > p.json`
+//! `cargo run --release --example make_path -- sparse SEED S NNZ KNOTS > p.json`
+
+use htsched::certify::testing::{random_dense_path, random_sparse_ring_path};
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let num = |i: usize| -> u64 {
+        args.get(i)
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("usage: make_path dense|sparse SEED S A|NNZ KNOTS"))
+    };
+    let path = match args.first().map(String::as_str) {
+        Some("dense") => {
+            random_dense_path(num(1), num(2) as usize, num(3) as usize, num(4) as usize)
+        }
+        Some("sparse") => {
+            random_sparse_ring_path(num(1), num(2) as usize, num(3) as usize, num(4) as usize)
+        }
+        _ => panic!("usage: make_path dense|sparse SEED S A|NNZ KNOTS"),
+    };
+    serde_json::to_writer(std::io::stdout().lock(), &path).expect("write JSON");
+}
