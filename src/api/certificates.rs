@@ -34,9 +34,8 @@ use crate::startup::AppState;
 pub const WAIT_COST_LIMIT: f64 = 2e8;
 /// Longest a `?wait=true` request waits before answering 202 anyway.
 pub const WAIT_TIME_LIMIT: Duration = Duration::from_secs(20);
-/// The engine's defaults (SPEC §2.1) for the cost estimate when the input leaves them unset.
+/// The engine's default `grid` (SPEC §2.1) for the cost estimate when the input leaves it unset.
 const DEFAULT_GRID: usize = 8;
-const DEFAULT_REFINE: usize = 16;
 /// Largest ring example served: numbers in its transition tensors, n²·3·k. Past it the JSON
 /// would outgrow the default body limit and could not be posted back.
 pub const MAX_RING_NUMBERS: usize = 4_000_000;
@@ -59,7 +58,11 @@ pub fn estimated_cost(input: &PathInput) -> f64 {
         PathSpec::Knots { knots, .. } | PathSpec::Samples { knots } => knots.len(),
     };
     let grid = input.options.grid.unwrap_or(DEFAULT_GRID).max(1) as f64;
-    let refine = input.options.refine.unwrap_or(DEFAULT_REFINE).max(1) as f64;
+    let refine = input
+        .options
+        .refine
+        .unwrap_or_else(|| engine::options::default_refine(input.n_states).0)
+        .max(1) as f64;
     let s = input.n_states as f64;
     let a = input.n_actions as f64;
     knots.saturating_sub(1).max(1) as f64 * grid * refine * s * s * (s + a)

@@ -4,7 +4,9 @@
 //! one kink at τ = 0.6 where the gap g(τ) = 0.5·|τ − 0.6| closes, the regular region
 //! {g ≥ ξ = 0.01} = [0, 0.58] ∪ [0.62, 1], and tubes at two origins.
 
-use crate::certify::output::*;
+use serde_json::{json, Value};
+
+use crate::certify::output::Certificate;
 
 pub const XI: f64 = 0.01;
 
@@ -13,97 +15,90 @@ pub fn gap(tau: f64) -> f64 {
 }
 
 pub fn certificate() -> Certificate {
-    let points = (0..=16)
+    // Built through serde so fields the engine adds (all `#[serde(default)]`) need no edits here.
+    let points: Vec<Value> = (0..=16)
         .map(|i| {
             let tau = f64::from(i) / 16.0;
             let speed = 0.2 + 0.1 * tau;
-            PointReport {
-                tau,
-                gap: gap(tau),
-                speed,
-                speed_bound_resolvent: 2.0 * speed,
-                speed_bound_lemma: 20.0 * speed,
-                curvature: 0.1,
-                regular: gap(tau) >= XI,
-            }
+            json!({
+                "tau": tau,
+                "gap": gap(tau),
+                "speed": speed,
+                "speed_bound_resolvent": 2.0 * speed,
+                "speed_bound_lemma": 20.0 * speed,
+                "curvature": 0.1,
+                "regular": gap(tau) >= XI,
+            })
         })
         .collect();
-    let interval = |tau0: f64, tau1: f64, true_drift: f64| IntervalReport {
-        tau0,
-        tau1,
-        pl: 0.5 * (tau1 - tau0),
-        curv: 0.05 * (tau1 - tau0),
-        phi: if tau0 < 0.6 && 0.6 < tau1 { 0.2 } else { 0.0 },
-        theorem_bound: 800.0 * (tau1 - tau0),
-        resolvent_bound: 0.9 * (tau1 - tau0),
-        speed_integral: 0.25 * (tau1 - tau0),
-        true_drift,
+    let interval = |tau0: f64, tau1: f64, true_drift: f64| {
+        json!({
+            "tau0": tau0,
+            "tau1": tau1,
+            "pl": 0.5 * (tau1 - tau0),
+            "curv": 0.05 * (tau1 - tau0),
+            "phi": if tau0 < 0.6 && 0.6 < tau1 { 0.2 } else { 0.0 },
+            "theorem_bound": 800.0 * (tau1 - tau0),
+            "resolvent_bound": 0.9 * (tau1 - tau0),
+            "speed_integral": 0.25 * (tau1 - tau0),
+            "true_drift": true_drift,
+        })
     };
-    let tube = |origin: f64, epsilon: f64, order: &str, half: f64| TubeReport {
-        origin,
-        epsilon,
-        order: order.to_owned(),
-        lower: (origin - half).max(0.0),
-        upper: (origin + half).min(1.0),
-        coverage: 1.0,
-        efficiency: 0.8,
+    let tube = |origin: f64, epsilon: f64, order: &str, half: f64| {
+        json!({
+            "origin": origin,
+            "epsilon": epsilon,
+            "order": order,
+            "lower": (origin - half).max(0.0),
+            "upper": (origin + half).min(1.0),
+            "coverage": 1.0,
+            "efficiency": 0.8,
+        })
     };
-    Certificate {
-        meta: Meta {
-            input_sha256: "ab".repeat(32),
-            engine_version: crate::certify::ENGINE_VERSION.to_owned(),
-            wall_ms: 12.5,
-            max_bellman_residual: 3e-13,
-            w1: "exact".to_owned(),
-            lipschitz_scale: 4.0,
-            gamma: 0.9,
-            n_states: 3,
-            n_actions: 2,
-        },
-        summary: Summary {
-            pl: 0.5,
-            curv: 0.05,
-            phi: 0.2,
-            theorem_bound: 800.0,
-            resolvent_bound: 0.9,
-            speed_integral: 0.25,
-            true_drift: 0.22,
-            n_kinks: 1,
-            regular_fraction: 0.96,
-        },
-        points,
-        kinks: vec![KinkReport {
-            tau: 0.6,
-            states: vec![0, 2],
-            from_action: 0,
-            to_action: 1,
-            phi: 0.2,
-        }],
-        regular_intervals: vec![[0.0, 0.58], [0.62, 1.0]],
-        segments: vec![interval(0.0, 0.5, 0.11), interval(0.5, 1.0, 0.115)],
-        prefixes: vec![interval(0.0, 0.5, 0.11), interval(0.0, 1.0, 0.22)],
-        tubes: [0.0, 1.0]
-            .into_iter()
-            .flat_map(|origin| {
-                [0.1, 0.5].into_iter().flat_map(move |eps| {
-                    [
-                        tube(origin, eps, "first", eps * 3.0),
-                        tube(origin, eps, "first_bound", eps),
-                        tube(origin, eps, "second", eps * 2.5),
-                    ]
-                })
+    let tubes: Vec<Value> = [0.0, 1.0]
+        .into_iter()
+        .flat_map(|origin| {
+            [0.1, 0.5].into_iter().flat_map(move |eps| {
+                [
+                    tube(origin, eps, "first", eps * 3.0),
+                    tube(origin, eps, "first_bound", eps),
+                    tube(origin, eps, "second", eps * 2.5),
+                ]
             })
-            .collect(),
-        gap_safe: vec![GapSafeReport {
-            origin: 0.0,
-            epsilon: 0.1,
-            certified: Some([0.0, 0.2]),
-            verified: Some([0.0, 0.58]),
-        }],
-        ellipsoid: None,
-        cone: None,
-        q: None,
-    }
+        })
+        .collect();
+    let value = json!({
+        "meta": {
+            "input_sha256": "ab".repeat(32),
+            "engine_version": crate::certify::ENGINE_VERSION,
+            "wall_ms": 12.5,
+            "max_bellman_residual": 3e-13,
+            "w1": "exact",
+            "lipschitz_scale": 4.0,
+            "gamma": 0.9,
+            "n_states": 3,
+            "n_actions": 2,
+        },
+        "summary": {
+            "pl": 0.5,
+            "curv": 0.05,
+            "phi": 0.2,
+            "theorem_bound": 800.0,
+            "resolvent_bound": 0.9,
+            "speed_integral": 0.25,
+            "true_drift": 0.22,
+            "n_kinks": 1,
+            "regular_fraction": 0.96,
+        },
+        "points": points,
+        "kinks": [{"tau": 0.6, "states": [0, 2], "from_action": 0, "to_action": 1, "phi": 0.2}],
+        "regular_intervals": [[0.0, 0.58], [0.62, 1.0]],
+        "segments": [interval(0.0, 0.5, 0.11), interval(0.5, 1.0, 0.115)],
+        "prefixes": [interval(0.0, 0.5, 0.11), interval(0.0, 1.0, 0.22)],
+        "tubes": tubes,
+        "gap_safe": [{"origin": 0.0, "epsilon": 0.1, "certified": [0.0, 0.2], "verified": [0.0, 0.58]}],
+    });
+    serde_json::from_value(value).expect("the fixture matches the certificate's shape")
 }
 
 /// The same certificate with every kind of awkward number in it.
@@ -125,5 +120,6 @@ pub fn awkward_certificate() -> Certificate {
     cert.regular_intervals.push([f64::NAN, 2.0]);
     cert.tubes[0].upper = f64::INFINITY;
     cert.tubes[1].coverage = f64::NAN;
+    cert.findings.push("<b>bound</b> below & beyond".to_owned());
     cert
 }

@@ -197,20 +197,42 @@ fn summary(html: &mut String, cert: &Certificate) {
 <tr><th class="l">input SHA-256</th><td class="mono">{}</td></tr>
 <tr><th class="l">engine</th><td class="l">{}</td></tr>
 <tr><th class="l">‖·‖<sub>W1*</sub> computed</th><td class="l">{}</td></tr>
-<tr><th class="l">Lipschitz scale L<sub>s</sub></th><td>{}</td></tr>
+<tr><th class="l">Lipschitz scale L<sub>s</sub></th><td>{} <small>{}</small></td></tr>
 <tr><th class="l">γ · S · A</th><td>{} · {} · {}</td></tr>
+<tr><th class="l">interpolation · grid · refine</th><td>{} · {} · {} <small>{}</small></td></tr>
+<tr><th class="l">solver</th><td class="l">{}</td></tr>
+<tr><th class="l">MDP solves · factorisations</th><td>{} · {}</td></tr>
 <tr><th class="l">worst Bellman residual ‖TQ−Q‖∞</th><td>{}</td></tr>
+<tr><th class="l">worst relative linear residual</th><td>{}</td></tr>
 <tr><th class="l">wall time</th><td>{} ms</td></tr></table></div>"#,
         escape(&m.input_sha256),
         escape(&m.engine_version),
         escape(&m.w1),
         fmt_num(m.lipschitz_scale),
+        escape(&m.lipschitz_source),
         fmt_num(m.gamma),
         m.n_states,
         m.n_actions,
+        or_dash(&m.interpolation),
+        m.grid,
+        m.refine,
+        escape(&m.refine_source),
+        or_dash(&m.solver.method),
+        m.solver.solves,
+        m.solver.factorizations,
         fmt_num(m.max_bellman_residual),
+        fmt_num(m.solver.max_linear_residual),
         fmt_num(m.wall_ms),
     );
+}
+
+/// Escaped text, or a dash for an empty string (fields older certificates lack).
+fn or_dash(text: &str) -> String {
+    if text.is_empty() {
+        "—".to_owned()
+    } else {
+        escape(text)
+    }
 }
 
 fn percent(fraction: f64) -> String {
@@ -223,7 +245,12 @@ fn percent(fraction: f64) -> String {
 
 /// Statements a reader should not have to work out from the tables.
 fn findings(html: &mut String, cert: &Certificate) {
-    let mut items: Vec<String> = Vec::new();
+    // The engine's own findings first: it knows things the certificate's numbers do not show.
+    let mut items: Vec<String> = cert
+        .findings
+        .iter()
+        .map(|f| format!(r#"<span class="bad">Engine finding:</span> {}"#, escape(f)))
+        .collect();
     let intervals: Vec<(&str, &IntervalReport)> = cert
         .segments
         .iter()
@@ -401,6 +428,14 @@ fn figure_gap(html: &mut String, cert: &Certificate, options: &ReportOptions) {
         Axis::fit(y_values, false, "gap g(τ)"),
     );
     regular_bands(&mut figure, cert, 0.14);
+    for [a, b] in &cert.irregular_without_switch {
+        figure.mark(Mark::XBand {
+            x0: *a,
+            x1: *b,
+            color: ORANGE,
+            opacity: 0.18,
+        });
+    }
     kink_rules(&mut figure, cert, RED);
     if let Some((value, inferred)) = xi {
         let label = if inferred {
@@ -422,6 +457,7 @@ fn figure_gap(html: &mut String, cert: &Certificate, options: &ReportOptions) {
             "gap g(τ) = min over states of best − second-best Q*",
         )
         .legend(Swatch::Area(GREEN, 0.3), "regular region g ≥ ξ")
+        .legend(Swatch::Area(ORANGE, 0.3), "g < ξ without a switch")
         .legend(
             Swatch::Line(RED, Stroke::Dashed),
             "kink (optimal action switches)",
@@ -435,7 +471,7 @@ fn figure_gap(html: &mut String, cert: &Certificate, options: &ReportOptions) {
         html,
         &figure,
         &format!(
-            "The global action gap at every evaluation point. Where it drops to 0 two actions tie and the optimal policy switches (a kink, red); the shaded region is where the gap stays above the margin ξ, on which the first- and second-order tubes are certified.{xi_note}"
+            "The global action gap at every evaluation point. Where it drops to 0 two actions tie and the optimal policy switches (a kink, red); the green region is where the gap stays above the margin ξ, on which the first- and second-order tubes are certified; orange marks stretches below ξ where the policy nevertheless does not switch.{xi_note}"
         ),
     );
 }
