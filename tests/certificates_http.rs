@@ -36,14 +36,48 @@ fn small_path() -> Value {
     })
 }
 
-/// A path that takes the engine a noticeable while (seconds, not milliseconds): the ring
-/// example refined finely.
+/// A dense path of `s` states, 3 actions and `k` knots with pseudo-random (seeded, reproducible)
+/// rewards and stochastic rows: a workload whose size the tests choose.
+fn dense_path(s: usize, k: usize, options: Value) -> Value {
+    let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
+    let mut uniform = move || {
+        // xorshift64*: enough for test data, no dependency.
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        (state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let knots: Vec<Value> = (0..k)
+        .map(|i| {
+            let rewards: Vec<Vec<f64>> = (0..s)
+                .map(|_| (0..3).map(|_| uniform()).collect())
+                .collect();
+            let transitions: Vec<Vec<Vec<f64>>> = (0..s)
+                .map(|_| {
+                    (0..3)
+                        .map(|_| {
+                            let row: Vec<f64> = (0..s).map(|_| 0.05 + uniform()).collect();
+                            let total: f64 = row.iter().sum();
+                            row.iter().map(|p| p / total).collect()
+                        })
+                        .collect()
+                })
+                .collect();
+            json!({"tau": i as f64, "rewards": rewards, "transitions": transitions})
+        })
+        .collect();
+    json!({
+        "gamma": 0.9,
+        "n_states": s,
+        "n_actions": 3,
+        "path": {"kind": "knots", "knots": knots},
+        "options": options,
+    })
+}
+
+/// A path that keeps one worker busy for a noticeable while (about a second or more).
 fn slow_path() -> Value {
-    let input = htsched::certify::ring_example(htsched::certify::RingRegime::Kink, 24, 41)
-        .expect("the ring example builds");
-    let mut value = serde_json::to_value(input).unwrap();
-    value["options"] = json!({"grid": 16, "refine": 32});
-    value
+    dense_path(40, 9, json!({"grid": 16, "refine": 32}))
 }
 
 async fn post(app: &common::TestApp, query: &str, body: &Value) -> reqwest::Response {
@@ -204,11 +238,8 @@ async fn wait_true_on_a_small_path_answers_200_with_the_certificate() {
 #[tokio::test]
 async fn wait_true_on_a_large_path_still_answers_202() {
     let app = common::spawn_app().await;
-    // (K−1)·grid·refine·S²·(S+A) = 100·8·32·400·23 ≈ 2.4e8, just above the limit.
-    let input = htsched::certify::ring_example(htsched::certify::RingRegime::Length, 20, 101)
-        .expect("the ring example builds");
-    let mut input = serde_json::to_value(input).unwrap();
-    input["options"] = json!({"grid": 8, "refine": 32});
+    // Estimated cost (K−1)·grid·refine·S²·(S+A) = 20·8·256·400·23 ≈ 3.8e8 > 2e8.
+    let input = dense_path(20, 21, json!({"grid": 8, "refine": 256}));
     let response = post(&app, "?wait=true", &input).await;
     assert_eq!(response.status(), StatusCode::ACCEPTED);
     let body: Value = response.json().await.unwrap();
@@ -243,70 +274,79 @@ async fn refused_with(app: &common::TestApp, body: String) -> (StatusCode, Value
 async fn bad_paths_are_refused_with_a_message_that_names_the_culprit() {
     let app = common::spawn_app().await;
     type Mutation = fn(&mut Value);
-    let cases: [(&str, Mutation, StatusCode, &[&str]); 8] = [
+    // (what, mutation, the field named, words the message must contain)
+    let cases: [(&str, Mutation, &str, &[&str]); 8] = [
         (
             "a row that does not sum to 1",
             |p| p["path"]["knots"][1]["transitions"][1][0] = json!([0.5, 0.4]),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            &["transitions"],
+            "path.knots[1].transitions[1][0]",
+            &["knot 1 (τ=1), state 1, action 0", "sum to 0.9"],
         ),
         (
             "a negative probability",
             |p| p["path"]["knots"][0]["transitions"][0][1] = json!([1.2, -0.2]),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            &["transitions"],
+            "path.knots[0].transitions[0][1]",
+            &["knot 0 (τ=0), state 0, action 1", "negative"],
         ),
         (
             "rewards of the wrong shape",
             |p| p["path"]["knots"][0]["rewards"] = json!([[1.0, 0.0]]),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            &["rewards"],
+            "path.knots[0].rewards",
+            &["S×A = 2×2", "got 1 rows"],
         ),
         (
             "transitions of the wrong shape",
             |p| p["path"]["knots"][1]["transitions"][0] = json!([[1.0, 0.0, 0.0], [0.0, 1.0]]),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            &["transitions"],
+            "path.knots[1].transitions[0][0]",
+            &["state 0, action 0", "S = 2 entries, got 3"],
         ),
         (
             "γ = 1",
             |p| p["gamma"] = json!(1.0),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            &["gamma"],
+            "gamma",
+            &["(0,1)", "got 1"],
         ),
         (
             "γ = 0",
             |p| p["gamma"] = json!(0.0),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            &["gamma"],
+            "gamma",
+            &["(0,1)", "got 0"],
         ),
         (
             "τ not increasing",
             |p| p["path"]["knots"][1]["tau"] = json!(0.0),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            &["tau"],
+            "path.knots[1].tau",
+            &["strictly increasing"],
         ),
         (
             "an asymmetric metric",
             |p| p["metric"] = json!({"matrix": [[0.0, 1.0], [2.0, 0.0]]}),
-            StatusCode::UNPROCESSABLE_ENTITY,
-            &["metric"],
+            "metric.matrix[1][0]",
+            &["symmetric"],
         ),
     ];
-    for (what, mutate, expected, mentions) in cases {
+    for (what, mutate, field, mentions) in cases {
         let mut path = small_path();
         mutate(&mut path);
         let (status, error) = refused_with(&app, path.to_string()).await;
-        assert_eq!(status, expected, "{what}: {error}");
-        let field = error["field"].as_str().unwrap_or_default();
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{what}: {error}");
+        assert_eq!(error["code"], "invalid_input", "{what}");
+        assert_eq!(error["field"], field, "{what}: {error}");
         let message = error["message"].as_str().unwrap_or_default();
-        for word in mentions {
+        for words in mentions {
             assert!(
-                field.contains(word) || message.contains(word),
-                "{what}: neither field `{field}` nor message `{message}` names {word}"
+                message.contains(words),
+                "{what}: `{message}` lacks `{words}`"
             );
         }
     }
+    // A wrong JSON type is named by its path too.
+    let mut path = small_path();
+    path["path"]["knots"][0]["rewards"][1][0] = json!("high");
+    let (status, error) = refused_with(&app, path.to_string()).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{error}");
+    assert_eq!(error["code"], "invalid_json");
+    assert_eq!(error["field"], "path.knots[0].rewards[1][0]", "{error}");
 
     // Tokens JSON does not allow, and numbers beyond f64, are syntax errors at a named field.
     let text = small_path().to_string();

@@ -217,7 +217,7 @@ pub fn parse_path_input(bytes: &[u8]) -> Result<PathInput, ApiError> {
     let mut deserializer = serde_json::Deserializer::from_slice(bytes);
     let input: PathInput =
         serde_path_to_error::deserialize(&mut deserializer).map_err(|error| {
-            let path = error.path().to_string();
+            let mut path = error.path().to_string();
             let inner = error.into_inner();
             let (status, code) = match inner.classify() {
                 serde_json::error::Category::Data => {
@@ -227,17 +227,23 @@ pub fn parse_path_input(bytes: &[u8]) -> Result<PathInput, ApiError> {
                 | serde_json::error::Category::Syntax
                 | serde_json::error::Category::Eof => (StatusCode::BAD_REQUEST, "malformed_json"),
             };
-            let api = if path == "." {
-                ApiError::new(status, code, format!("invalid path JSON: {inner}"))
+            let mut message = inner.to_string();
+            if status == StatusCode::UNPROCESSABLE_ENTITY {
+                if let Some((deeper, why)) = locate_data_error(bytes, &path) {
+                    path = deeper;
+                    message = why;
+                }
+            }
+            if path == "." {
+                ApiError::new(status, code, format!("invalid path JSON: {message}"))
             } else {
                 ApiError::new(
                     status,
                     code,
-                    format!("invalid path JSON at `{path}`: {inner}"),
+                    format!("invalid path JSON at `{path}`: {message}"),
                 )
                 .with_field(path)
-            };
-            api
+            }
         })?;
     deserializer.end().map_err(|e| {
         ApiError::new(
@@ -248,6 +254,84 @@ pub fn parse_path_input(bytes: &[u8]) -> Result<PathInput, ApiError> {
     })?;
     engine::validate(&input)?;
     Ok(input)
+}
+
+/// The knots of either path kind, for locating errors inside them.
+#[derive(Deserialize)]
+struct KnotsProbe {
+    #[allow(dead_code)]
+    knots: Vec<engine::KnotInput>,
+}
+
+/// Serde buffers internally tagged (`path.kind`) and untagged (`transitions`) enums before it
+/// decodes them, so a type error inside is reported at the enum, not at the value. Decode that
+/// part again on its own to find the exact element; returns the deeper
+/// path and the reason, or `None` if nothing deeper is found. Runs only on a refused body.
+fn locate_data_error(bytes: &[u8], path: &str) -> Option<(String, String)> {
+    let root: serde_json::Value = serde_json::from_slice(bytes).ok()?;
+    let mut path = path.to_owned();
+    let mut found = None;
+    // Each round goes one enum deeper: `path` → `path.knots[k].transitions` → the element.
+    // Transitions are decoded in the layout their first entry shows (a number: dense).
+    for _ in 0..3 {
+        let value = navigate(&root, &path)?;
+        let last = path.rsplit('.').next().unwrap_or("");
+        let error: Option<serde_path_to_error::Error<serde_json::Error>> = if path == "path" {
+            serde_path_to_error::deserialize::<_, KnotsProbe>(value).err()
+        } else if last.starts_with("transitions") && !last.contains('[') {
+            // Sparse rows hold `[s', p]` pairs where dense rows hold numbers: the first entry
+            // that is either tells which layout was meant.
+            let looks_sparse = value
+                .as_array()
+                .into_iter()
+                .flatten()
+                .flat_map(|state| state.as_array().into_iter().flatten())
+                .flat_map(|row| row.as_array().into_iter().flatten())
+                .find(|entry| entry.is_number() || entry.is_array())
+                .is_some_and(serde_json::Value::is_array);
+            if looks_sparse {
+                serde_path_to_error::deserialize::<_, Vec<Vec<Vec<(usize, f64)>>>>(value).err()
+            } else {
+                serde_path_to_error::deserialize::<_, Vec<Vec<Vec<f64>>>>(value).err()
+            }
+        } else {
+            None
+        };
+        let Some(best) = error else {
+            break;
+        };
+        let sub = best.path().to_string();
+        if sub == "." {
+            break;
+        }
+        path = if sub.starts_with('[') {
+            format!("{path}{sub}")
+        } else {
+            format!("{path}.{sub}")
+        };
+        found = Some((path.clone(), best.into_inner().to_string()));
+    }
+    found
+}
+
+/// The value at a serde_path_to_error path such as `path.knots[0].rewards[1]`.
+fn navigate<'a>(root: &'a serde_json::Value, path: &str) -> Option<&'a serde_json::Value> {
+    let mut value = root;
+    for part in path.split('.') {
+        let (name, indices) = match part.split_once('[') {
+            Some((name, rest)) => (name, Some(rest)),
+            None => (part, None),
+        };
+        if !name.is_empty() {
+            value = value.get(name)?;
+        }
+        if let Some(indices) = indices {
+            for index in indices.trim_end_matches(']').split("][") {
+                value = value.get(index.parse::<usize>().ok()?)?;
+            }
+        }
+    }
+    Some(value)
 }
 
 fn check_json_content_type(headers: &HeaderMap) -> Result<(), ApiError> {
@@ -658,6 +742,50 @@ mod tests {
         let error = parse_path_input(br#"{"gamma": "high"}"#).unwrap_err();
         assert_eq!(error.status, StatusCode::UNPROCESSABLE_ENTITY);
         assert!(error.message.contains("`gamma`"), "{}", error.message);
+    }
+
+    fn one_knot_path(knot: &str) -> String {
+        format!(
+            r#"{{"gamma": 0.9, "n_states": 2, "n_actions": 1,
+                "path": {{"kind": "knots", "knots": [{knot}]}}}}"#
+        )
+    }
+
+    #[test]
+    fn a_type_error_inside_the_tagged_path_is_located_at_the_element() {
+        let body = one_knot_path(
+            r#"{"tau": 0, "rewards": [[1], ["high"]], "transitions": [[[1, 0]], [[0, 1]]]}"#,
+        );
+        let error = parse_path_input(body.as_bytes()).unwrap_err();
+        assert_eq!(error.status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(
+            error.field.as_deref(),
+            Some("path.knots[0].rewards[1][0]"),
+            "{}",
+            error.message
+        );
+        assert!(error.message.contains("expected f64"), "{}", error.message);
+    }
+
+    #[test]
+    fn a_type_error_inside_the_transitions_is_located_at_the_element() {
+        let body = one_knot_path(
+            r#"{"tau": 0, "rewards": [[1], [0]], "transitions": [[[1, 0]], [[0, "x"]]]}"#,
+        );
+        let error = parse_path_input(body.as_bytes()).unwrap_err();
+        assert_eq!(
+            error.field.as_deref(),
+            Some("path.knots[0].transitions[1][0][1]"),
+            "{}",
+            error.message
+        );
+    }
+
+    #[test]
+    fn navigation_follows_names_and_indices() {
+        let root = serde_json::json!({"a": {"b": [[1, 2], [3, {"c": 4}]]}});
+        assert_eq!(navigate(&root, "a.b[1][1].c"), Some(&serde_json::json!(4)));
+        assert_eq!(navigate(&root, "a.b[2]"), None);
     }
 
     #[test]
