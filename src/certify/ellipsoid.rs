@@ -9,6 +9,8 @@
 //! flagged in `unbounded`.
 
 #![allow(non_snake_case)]
+// index loops over (s, a) mirror the formulas
+#![allow(clippy::needless_range_loop)]
 
 use faer::{Mat, Side};
 use rand::{Rng, SeedableRng};

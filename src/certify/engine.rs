@@ -9,6 +9,8 @@
 //! - a bound below the solved true drift is pushed to `findings`, never adjusted.
 
 #![allow(non_snake_case)]
+// index loops over (s, a) mirror the formulas
+#![allow(clippy::needless_range_loop)]
 
 use std::time::Instant;
 

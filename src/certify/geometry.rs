@@ -15,6 +15,8 @@
 //! ‖Δr_k/Δτ_k − Δr_{k−1}/Δτ_{k−1}‖∞ + L_s·sup‖ΔP_k/Δτ_k − ΔP_{k−1}/Δτ_{k−1}‖_{W1*}.
 
 #![allow(non_snake_case)]
+// index loops over (s, a) mirror the formulas
+#![allow(clippy::needless_range_loop)]
 
 use super::dual_norm_shim::{oscillation, DualNorm};
 use super::error::Result;

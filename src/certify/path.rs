@@ -11,6 +11,8 @@
 //! Both weights are monotone from 0 to 1, so every P_τ stays stochastic.
 
 #![allow(non_snake_case)]
+// index loops over (s, a) mirror the formulas
+#![allow(clippy::needless_range_loop)]
 
 use super::error::{CertifyError, Result};
 use super::input::{Interpolation, KnotInput, Metric, PathInput, PathSpec, TransitionsInput};

@@ -17,6 +17,8 @@
 //! start.
 
 #![allow(non_snake_case)]
+// index loops over (s, a) mirror the formulas
+#![allow(clippy::needless_range_loop)]
 
 use faer::linalg::solvers::{PartialPivLu, Solve};
 use faer::sparse::linalg::solvers::{Lu as SpLu, SymbolicLu};

@@ -1,0 +1,33 @@
+//! Times one certificate of a benchmark path and prints its metadata and summary:
+//! `cargo run --release --example time_certify -- dense SEED S A KNOTS [refine]`
+//! `cargo run --release --example time_certify -- sparse SEED S NNZ KNOTS [refine]`
+
+use htsched::certify::testing::{random_dense_path, random_sparse_ring_path};
+use htsched::certify::{certify, NoProgress};
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let num = |i: usize| -> u64 {
+        args.get(i)
+            .and_then(|s| s.parse().ok())
+            .expect("usage: time_certify dense|sparse SEED S A|NNZ KNOTS [refine]")
+    };
+    let mut path = match args.first().map(String::as_str) {
+        Some("dense") => {
+            random_dense_path(num(1), num(2) as usize, num(3) as usize, num(4) as usize)
+        }
+        Some("sparse") => {
+            random_sparse_ring_path(num(1), num(2) as usize, num(3) as usize, num(4) as usize)
+        }
+        _ => panic!("usage: time_certify dense|sparse SEED S A|NNZ KNOTS [refine]"),
+    };
+    if let Some(r) = args.get(5) {
+        path.options.refine = Some(r.parse().expect("refine"));
+    }
+    let t = std::time::Instant::now();
+    let c = certify(&path, &NoProgress).expect("certificate");
+    eprintln!("wall {:.3} s", t.elapsed().as_secs_f64());
+    println!("{}", serde_json::to_string_pretty(&c.meta).unwrap());
+    println!("{}", serde_json::to_string_pretty(&c.summary).unwrap());
+    println!("findings: {:?}", c.findings);
+}
