@@ -729,7 +729,7 @@ fn tables(html: &mut String, cert: &Certificate) {
         html.push_str("<p>No optimal-action switch along the path.</p>");
     } else {
         foldable(html, "Kinks", cert.kinks.len(), |html| {
-            html.push_str(r#"<table><tr><th>#</th><th>τ (tie, to 1e-9)</th><th class="l">states</th><th>action from → to</th><th>Φ over its window</th></tr>"#);
+            html.push_str(r#"<table><tr><th>#</th><th>τ (tie, to 1e-9)</th><th class="l">states</th><th>action from → to</th><th>window ±ε<sub>i</sub></th><th>Φ over its window</th></tr>"#);
             for (k, kink) in cert.kinks.iter().enumerate() {
                 let mut states: Vec<String> =
                     kink.states.iter().take(12).map(|s| s.to_string()).collect();
@@ -738,12 +738,13 @@ fn tables(html: &mut String, cert: &Certificate) {
                 }
                 let _ = write!(
                     html,
-                    r#"<tr><td>{}</td><td>{}</td><td class="l">{}</td><td>{} → {}</td><td>{}</td></tr>"#,
+                    r#"<tr><td>{}</td><td>{}</td><td class="l">{}</td><td>{} → {}</td><td>{}</td><td>{}</td></tr>"#,
                     k + 1,
                     fmt_num(kink.tau),
                     states.join(", "),
                     kink.from_action,
                     kink.to_action,
+                    fmt_num(kink.window),
                     fmt_num(kink.phi)
                 );
             }
