@@ -32,7 +32,7 @@ impl Row<'_> {
     #[inline]
     pub fn dot(&self, v: &[f64]) -> f64 {
         match self {
-            Row::Dense(p) => p.iter().zip(v).map(|(p, v)| p * v).sum(),
+            Row::Dense(p) => dot(p, v),
             Row::Sparse(e) => e.iter().map(|&(j, p)| p * v[j]).sum(),
         }
     }
@@ -69,6 +69,27 @@ impl Row<'_> {
             }
         }
     }
+}
+
+/// Dense dot product with four accumulators (lets the compiler vectorise the reduction).
+#[inline]
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        acc[0] += x[0] * y[0];
+        acc[1] += x[1] * y[1];
+        acc[2] += x[2] * y[2];
+        acc[3] += x[3] * y[3];
+    }
+    let mut tail = 0.0;
+    for (x, y) in ra.iter().zip(rb) {
+        tail += x * y;
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 /// Interpolation weight of a segment and its derivatives at u ∈ [0,1].

@@ -110,6 +110,12 @@ pub struct Solver<'m, 'a> {
     factor: Option<Factor>,
     symbolic: Option<(Vec<usize>, Vec<usize>, SymbolicLu<usize>)>,
     pub stats: SolveStats,
+    /// Seconds the last factorisation took, and seconds spent in correction sweeps since: once
+    /// the sweeps have cost as much as a factorisation, the next solve refactors at its own
+    /// (τ, π). This picks between "one factorisation, many sweeps" and "factor every point" by
+    /// measurement, for dense and sparse alike.
+    factor_secs: f64,
+    sweep_secs: f64,
     /// Running sup of V*'s Lipschitz data is kept by the caller; this is scratch.
     buf: Vec<f64>,
 }
@@ -124,6 +130,8 @@ impl<'m, 'a> Solver<'m, 'a> {
             model,
             factor: None,
             symbolic: None,
+            factor_secs: 0.0,
+            sweep_secs: 0.0,
             stats: SolveStats::default(),
             buf: vec![0.0; model.n_states],
         }
@@ -181,15 +189,19 @@ impl<'m, 'a> Solver<'m, 'a> {
         }
         self.stats.pi_iterations += iters;
         self.stats.solves += 1;
-        // canonical tie-break: lowest action index within the tie tolerance
+        // canonical tie-break: lowest action index within the tie tolerance.
+        // Bellman residual: with Q = r + γPV for the solver's V and m = max_a Q,
+        // TQ − Q = γP(m − V), so ‖TQ − Q‖∞ ≤ γ‖m − V‖∞ (P stochastic): an exact bound in O(S)
+        // that also measures the linear solve's accuracy, since m(s) − V(s) ≥ Q(s,π(s)) − V(s)
+        // is the residual of (I − γP_π)V = r_π at s.
         let mut gap = f64::INFINITY;
-        let mut mx = vec![0.0; S];
+        let mut res = 0.0f64;
         for s in 0..S {
             let qs = &q[s * A..(s + 1) * A];
             let best = qs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             let tol = TIE_TOL * (1.0 + best.abs());
+            res = res.max(g * (best - v[s]).abs());
             pi[s] = (0..A).find(|&a| qs[a] >= best - tol).unwrap_or(0);
-            mx[s] = best;
             let second = (0..A)
                 .filter(|&a| a != pi[s])
                 .map(|a| qs[a])
@@ -197,20 +209,10 @@ impl<'m, 'a> Solver<'m, 'a> {
             gap = gap.min(best - second);
             v[s] = qs[pi[s]];
         }
-        // Bellman residual ‖TQ − Q‖∞ with TQ = r + γ P max_a Q
-        let mut pm = vec![0.0; S * A];
-        m.apply_kernel(l, &mx, Some(&mut pm), None);
-        let mut res = 0.0f64;
-        for i in 0..S * A {
-            res = res.max((r[i] + g * pm[i] - q[i]).abs());
-        }
         let scale = 1.0 + inf_norm(&q);
         if !res.is_finite() || res > 1e-8 * scale {
             return Err(CertifyError::Numerical {
-                message: format!(
-                    "Bellman residual {res:e} at τ={} exceeds 1e-8·(1+‖Q‖∞)",
-                    l.tau
-                ),
+                message: format!("Bellman residual {res:e} at τ={} exceeds 1e-8·(1+‖Q‖∞)", l.tau),
             });
         }
         self.stats.max_residual = self.stats.max_residual.max(res);
@@ -286,9 +288,12 @@ impl<'m, 'a> Solver<'m, 'a> {
         if bn == 0.0 {
             return Ok(vec![0.0; n]);
         }
-        // 1) iterate with the factorisation we have
-        if self.factor.is_some() {
-            if let Some(x) = self.iterate(l, pi, b, bn, &mut res, MAX_SWEEPS)? {
+        // 1) iterate with the factorisation we have, unless its sweeps have cost a factorisation
+        if self.factor.is_some() && self.sweep_secs <= self.factor_secs {
+            let t = std::time::Instant::now();
+            let x = self.iterate(l, pi, b, bn, &mut res, MAX_SWEEPS)?;
+            self.sweep_secs += t.elapsed().as_secs_f64();
+            if let Some(x) = x {
                 return Ok(x);
             }
         }
@@ -356,6 +361,14 @@ impl<'m, 'a> Solver<'m, 'a> {
     }
 
     fn factorize(&mut self, l: &Locus, pi: &[usize]) -> Result<()> {
+        let t = std::time::Instant::now();
+        self.factorize_inner(l, pi)?;
+        self.factor_secs = t.elapsed().as_secs_f64();
+        self.sweep_secs = 0.0;
+        Ok(())
+    }
+
+    fn factorize_inner(&mut self, l: &Locus, pi: &[usize]) -> Result<()> {
         let m = self.model;
         let (S, g, w) = (m.n_states, m.gamma, l.wt.w);
         self.stats.factorizations += 1;
