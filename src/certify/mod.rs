@@ -5,10 +5,12 @@
 //! CONTRACT (skeleton): `input`, `output`, `error` types and the entry points below are fixed;
 //! the engine owner implements them and may add fields and modules, but renames none.
 
+pub mod dual_norm;
 pub mod error;
 pub mod input;
 pub mod jobs;
 pub mod output;
+pub mod ring;
 
 pub use error::{CertifyError, Result};
 pub use input::{
@@ -56,6 +58,5 @@ pub enum RingRegime {
 /// The paper's ring path (App. F, SPEC §2.5): `n` states on a ring, actions L/N/R, ε-uniform
 /// mixing, a smooth von Mises reward bump whose continuous centre moves with τ; `k` knots.
 pub fn ring_example(regime: RingRegime, n: usize, k: usize) -> Result<PathInput> {
-    let _ = (regime, n, k);
-    todo!("certify engine")
+    ring::ring_example(regime, n, k)
 }
