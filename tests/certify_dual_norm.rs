@@ -386,6 +386,16 @@ fn hand_computed_norms_on_the_ring() {
 }
 
 #[test]
+fn unsorted_sparse_indices_give_the_same_norm_as_sorted_ones() {
+    let ring = DualNorm::new(&Metric::Ring, 10).unwrap();
+    let sorted = ring.norm_sparse(&[1, 4, 9], &[0.5, -0.2, -0.3]);
+    let shuffled = ring.norm_sparse(&[9, 1, 4], &[-0.3, 0.5, -0.2]);
+    assert_eq!(sorted, shuffled);
+    // 1 → 9 is 2 steps around the wrap, 1 → 4 is 3 steps (capped at 2): 0.3·2 + 0.2·2.
+    assert!((sorted - 1.0).abs() < 1e-15, "{sorted}");
+}
+
+#[test]
 fn a_matrix_violating_the_triangle_inequality_is_measured_by_its_shortest_paths() {
     // d(0,2) = 1.9 but 0 → 1 → 2 costs 0.2: every f with |f_i − f_j| ≤ d_ij has
     // |f_0 − f_2| ≤ 0.2, so moving a unit 0 → 2 is worth 0.2, not 1.9.

@@ -17,7 +17,7 @@
 //!   f ∈ {−1, 0, 1}^S. A three-state dynamic programme along the path (three of them around the
 //!   cycle, one per value of f_0) finds it in O(nnz(ξ)); states with ξ_i = 0 are projected out
 //!   (two non-zeros g apart only need |f_a − f_b| ≤ g). Exact, for every S.
-//! * `{matrix}` with S ≤ [`DEFAULT_EXACT_LIMIT`]: the cost min(d, 2) is closed under shortest
+//! * `{matrix}` with S ≤ [`DEFAULT_EXACT_LIMIT`] (64): the cost min(d, 2) is closed under shortest
 //!   paths once (Floyd–Warshall, O(S³), at construction) and each ξ is solved as a transportation
 //!   problem between its positive and negative support by successive shortest paths with
 //!   potentials (primal–dual; Dijkstra on the dense residual graph). Exact up to rounding.
@@ -32,9 +32,11 @@ use super::error::{CertifyError, Result};
 use super::input::Metric;
 use serde::{Deserialize, Serialize};
 
-/// Largest S for which a `{matrix}` metric is solved exactly (provisional; the measured costs
-/// behind the choice are in `docs/certify-aux.md`).
-pub const DEFAULT_EXACT_LIMIT: usize = 256;
+/// Largest S for which a `{matrix}` metric is solved exactly. Chosen by measurement (release
+/// build, a loaded 2-core machine; `docs/certify-aux.md`): a fully supported row costs ≈ 0.26 ms
+/// at S = 32, ≈ 1.5 ms at S = 64, ≈ 11 ms at S = 128 and ≈ 84 ms at S = 256 (the solver grows
+/// like S³), so 64 keeps a path's S·A·(K − 1) distinct ∂P rows within seconds.
+pub const DEFAULT_EXACT_LIMIT: usize = 64;
 
 /// How ‖·‖_{W1*} was computed; reported in the certificate's `meta.w1`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -170,11 +172,10 @@ impl DualNorm {
             values.len(),
             "dual norm: indices/values lengths differ"
         );
-        debug_assert!(
-            indices.windows(2).all(|w| w[0] < w[1]),
-            "dual norm: sparse indices must be strictly ascending"
+        assert!(
+            indices.iter().all(|&i| i < self.n),
+            "dual norm: sparse index out of range"
         );
-        debug_assert!(indices.last().is_none_or(|&i| i < self.n));
         let nz = indices
             .iter()
             .zip(values)
@@ -225,7 +226,20 @@ impl DualNorm {
 
     /// The three-value dynamic programme for `line` and `ring` over the non-zeros of ξ.
     fn chain_norm(&self, nz: impl Iterator<Item = (usize, f64)>) -> f64 {
-        let nz: Vec<(usize, f64)> = nz.collect();
+        let mut nz: Vec<(usize, f64)> = nz.collect();
+        // The DP walks the states in order; a caller that broke the ascending-indices contract
+        // gets a sorted copy rather than a wrong gap.
+        if nz.windows(2).any(|w| w[0].0 >= w[1].0) {
+            nz.sort_by_key(|e| e.0);
+            nz.dedup_by(|b, a| {
+                if a.0 == b.0 {
+                    a.1 += b.1;
+                    true
+                } else {
+                    false
+                }
+            });
+        }
         match self.kind {
             Kind::Line => line_dp(&nz),
             Kind::Ring => ring_dp(&nz, self.n),
