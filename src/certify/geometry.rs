@@ -18,7 +18,7 @@
 // index loops over (s, a) mirror the formulas
 #![allow(clippy::needless_range_loop)]
 
-use super::dual_norm_shim::{oscillation, DualNorm};
+use super::dual_norm::{oscillation, DualNorm};
 use super::error::Result;
 use super::input::Interpolation;
 use super::options::Options;

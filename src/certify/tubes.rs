@@ -4,7 +4,7 @@
 //! Radii are conservative inside a quadrature cell: between two nodes the integrand is taken at
 //! the larger of its two end values (an upper Riemann sum), so a radius never rests on the
 //! trapezoid rule's under-estimate on a concave stretch. Reported integrals (∫v per segment) use
-//! the trapezoid rule.
+//! the trapezoid rule plus its Lipschitz remainder ([`cumulative_upper`]).
 
 /// Which integrand a tube uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -32,6 +32,27 @@ pub fn cumulative(tau: &[f64], f: &[f64]) -> Vec<f64> {
     let mut c = vec![0.0; tau.len()];
     for j in 1..tau.len() {
         c[j] = c[j - 1] + 0.5 * (f[j - 1] + f[j]) * (tau[j] - tau[j - 1]);
+    }
+    c
+}
+
+/// Cumulative upper estimate of ∫f: per cell the trapezoid plus ¼·L·h², L = max(lip_a, lip_b).
+/// If |f'| ≤ L on the cell, the trapezoid's error is at most L·h²/4 (the worst case is the tent
+/// between the end values), so this never falls below ∫f; for f = v = ‖Q'‖∞, |v'| ≤ κ = ‖Q''‖∞.
+/// The remainder is O(h²) per cell: relative excess ≈ h·κ/(4v) on the refined grid.
+///
+/// A cell flagged in `jump` (a kink bracket: the policy, hence v, jumps somewhere inside) is
+/// charged max(f_a, f_b)·h instead, since the switch may sit anywhere in it.
+pub fn cumulative_upper(tau: &[f64], f: &[f64], lip: &[f64], jump: &[bool]) -> Vec<f64> {
+    let mut c = vec![0.0; tau.len()];
+    for j in 1..tau.len() {
+        let h = tau[j] - tau[j - 1];
+        let inc = if jump[j] {
+            f[j - 1].max(f[j]) * h
+        } else {
+            0.5 * (f[j - 1] + f[j]) * h + 0.25 * lip[j - 1].max(lip[j]) * h * h
+        };
+        c[j] = c[j - 1] + inc;
     }
     c
 }
