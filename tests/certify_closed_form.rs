@@ -159,8 +159,13 @@ fn a_smoothstep_self_loop_path_has_the_closed_form_speed_and_curvature() {
     assert!(close(s.curv, 3.0, 1e-12), "Curv {}", s.curv);
     assert!(close(s.theorem_bound, 1.0 / 0.01 + 3.0 / 0.001, 1e-12));
     assert!(close(s.true_drift, 10.0, 1e-10));
-    // ∫v = 10 exactly; the trapezoid over 64 cells is within 1e-3
-    assert!(close(s.speed_integral, 10.0, 1e-3), "{}", s.speed_integral);
+    // ∫v = 10 exactly; the reported upper estimate (trapezoid + ¼κh² per cell, h = 1/64,
+    // κ ≤ 60) lies in [10, 10 + 64·15/64²]
+    assert!(
+        s.speed_integral >= 10.0 && s.speed_integral <= 10.0 + 15.0 / 64.0,
+        "{}",
+        s.speed_integral
+    );
 }
 
 #[test]

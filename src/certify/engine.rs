@@ -16,10 +16,10 @@ use std::time::Instant;
 
 use sha2::{Digest, Sha256};
 
-use super::dual_norm_shim::DualNorm;
+use super::dual_norm::DualNorm;
 use super::ellipsoid::ellipsoid_and_cone;
 use super::error::Result;
-use super::geometry::{kink_penalties, walk, Kink, Node, BISECT_TOL};
+use super::geometry::{kink_penalties, walk, Kink, Node, NodeKind, BISECT_TOL};
 use super::input::{Interpolation, PathInput};
 use super::options;
 use super::output::{
@@ -28,7 +28,7 @@ use super::output::{
 };
 use super::path::{Model, ROW_SUM_TOL};
 use super::solver::{Solver, SOLVE_TOL, TIE_TOL};
-use super::tubes::{coverage, cumulative, reach, true_extent, verified_safe, Order};
+use super::tubes::{coverage, cumulative_upper, reach, true_extent, verified_safe, Order};
 use super::{Progress, ENGINE_VERSION};
 
 /// Sub-intervals of each Φ window (SPEC: ≥ 64 solves per window).
@@ -94,7 +94,11 @@ pub fn run(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
             / om
     };
     let lemma: Vec<f64> = nodes.iter().map(lemma_bound).collect();
-    let cum_v = cumulative(&tau, &speed);
+    // cell j (between nodes j−1 and j) is a kink bracket when both ends are kink nodes
+    let jump: Vec<bool> = (0..nodes.len())
+        .map(|j| j > 0 && nodes[j].kind == NodeKind::Kink && nodes[j - 1].kind == NodeKind::Kink)
+        .collect();
+    let cum_v = cumulative_upper(&tau, &speed, &kappa, &jump);
 
     // points
     let points: Vec<PointReport> = nodes
@@ -184,7 +188,10 @@ pub fn run(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
         for (name, bound) in [
             ("Theorem 4.4 bound", theorem_bound),
             ("resolvent bound", resolvent_bound),
-            ("∫v (trapezoid over the refined nodes)", speed_integral),
+            (
+                "∫v (trapezoid + Lipschitz remainder over the refined nodes)",
+                speed_integral,
+            ),
         ] {
             if below(bound, true_drift) {
                 findings.push(format!(

@@ -5,7 +5,7 @@
 //! CONTRACT (skeleton): `input`, `output`, `error` types and the entry points below are fixed;
 //! the engine owner implements them and may add fields and modules, but renames none.
 
-mod dual_norm_shim;
+pub mod dual_norm;
 pub mod ellipsoid;
 pub mod engine;
 pub mod error;
@@ -16,6 +16,7 @@ pub mod options;
 pub mod output;
 pub mod path;
 pub mod report;
+pub mod ring;
 pub mod solver;
 pub mod testing;
 pub mod tubes;
@@ -64,6 +65,5 @@ pub enum RingRegime {
 /// The paper's ring path (App. F, SPEC §2.5): `n` states on a ring, actions L/N/R, ε-uniform
 /// mixing, a smooth von Mises reward bump whose continuous centre moves with τ; `k` knots.
 pub fn ring_example(regime: RingRegime, n: usize, k: usize) -> Result<PathInput> {
-    let _ = (regime, n, k);
-    todo!("certify engine")
+    ring::ring_example(regime, n, k)
 }

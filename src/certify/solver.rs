@@ -212,7 +212,10 @@ impl<'m, 'a> Solver<'m, 'a> {
         let scale = 1.0 + inf_norm(&q);
         if !res.is_finite() || res > 1e-8 * scale {
             return Err(CertifyError::Numerical {
-                message: format!("Bellman residual {res:e} at τ={} exceeds 1e-8·(1+‖Q‖∞)", l.tau),
+                message: format!(
+                    "Bellman residual {res:e} at τ={} exceeds 1e-8·(1+‖Q‖∞)",
+                    l.tau
+                ),
             });
         }
         self.stats.max_residual = self.stats.max_residual.max(res);
