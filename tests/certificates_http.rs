@@ -236,22 +236,34 @@ async fn wait_true_on_a_small_path_answers_200_with_the_certificate() {
 }
 
 #[tokio::test]
-async fn wait_true_on_a_large_path_still_answers_202() {
-    let app = common::spawn_app().await;
-    // Estimated cost (K−1)·grid·refine·S²·(S+A) = 20·8·256·400·23 ≈ 3.8e8 > 2e8.
-    let input = dense_path(20, 21, json!({"grid": 8, "refine": 256}));
-    let response = post(&app, "?wait=true", &input).await;
+async fn wait_true_on_a_large_path_answers_202_without_waiting() {
+    // The slow job occupies the only worker, so the large one stays queued and never runs.
+    let app = common::spawn_app_with(|config| {
+        config.certify.workers = 1;
+        config.certify.queue_capacity = 2;
+    })
+    .await;
+    let slow: Value = post(&app, "", &slow_path()).await.json().await.unwrap();
+    // Estimated cost 20·8·256·(20³/12 + 20²·3 + 13000) ≈ 6.1e8 > 5e8.
+    let large = dense_path(20, 21, json!({"grid": 8, "refine": 256}));
+    let response = post(&app, "?wait=true", &large).await;
     assert_eq!(response.status(), StatusCode::ACCEPTED);
+    assert!(response.headers().contains_key("location"));
     let body: Value = response.json().await.unwrap();
-    assert!(body["note"].as_str().unwrap().contains("estimated cost"));
-    let id = body["id"].as_str().unwrap();
-    let deleted = app
-        .client
-        .delete(app.url(&format!("/v1/certificates/{id}")))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(deleted.status(), StatusCode::NO_CONTENT);
+    assert_eq!(body["status"], "queued");
+    assert!(
+        body["note"].as_str().unwrap().contains("estimated cost"),
+        "{body}"
+    );
+    for id in [&body["id"], &slow["id"]] {
+        let deleted = app
+            .client
+            .delete(app.url(&format!("/v1/certificates/{}", id.as_str().unwrap())))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(deleted.status(), StatusCode::NO_CONTENT);
+    }
     app.stop().await;
 }
 
@@ -404,7 +416,8 @@ async fn the_ring_example_serves_a_valid_path_for_each_regime() {
         ("n=1", "n"),
         ("n=abc", "n"),
         ("k=0", "k"),
-        ("n=400&k=10001", "k"),
+        ("n=400&k=201", "k"),
+        ("k=202", "k"),
     ] {
         let (status, body) = get_json(&app, &format!("/v1/examples/ring?{query}")).await;
         assert_eq!(status, StatusCode::BAD_REQUEST, "{query}: {body}");

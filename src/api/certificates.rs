@@ -6,8 +6,9 @@
 //! `spawn_blocking`; certificates themselves run on the pool's own threads.
 //!
 //! `POST /v1/certificates?wait=true` answers 200 with the certificate when the path is small —
-//! an estimated cost of at most [`WAIT_COST_LIMIT`] (see [`estimated_cost`]) — and it finishes
-//! within [`WAIT_TIME_LIMIT`]; otherwise it answers 202 like a plain `POST`.
+//! an estimated cost of at most [`WAIT_COST_LIMIT`] (see [`estimated_cost`], about 2 s of one
+//! core in a release build) — and it finishes within [`WAIT_TIME_LIMIT`]; otherwise it answers
+//! 202 like a plain `POST`.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -30,8 +31,9 @@ use crate::certify::{self as engine, PathInput, PathSpec, RingRegime};
 use crate::metrics::Metrics;
 use crate::startup::AppState;
 
-/// Largest estimated cost that `?wait=true` waits for (≈ a few seconds of one core).
-pub const WAIT_COST_LIMIT: f64 = 2e8;
+/// Largest estimated cost that `?wait=true` waits for: ≈ 2 s of one core in a release build
+/// (one cost unit measured at ≈ 3.8 ns, see [`estimated_cost`]).
+pub const WAIT_COST_LIMIT: f64 = 5e8;
 /// Longest a `?wait=true` request waits before answering 202 anyway.
 pub const WAIT_TIME_LIMIT: Duration = Duration::from_secs(20);
 /// The engine's default `grid` (SPEC §2.1) for the cost estimate when the input leaves it unset.
@@ -40,7 +42,7 @@ const DEFAULT_GRID: usize = 8;
 /// would outgrow the default body limit and could not be posted back.
 pub const MAX_RING_NUMBERS: usize = 4_000_000;
 pub const MAX_RING_STATES: usize = 400;
-pub const MAX_RING_KNOTS: usize = 10_001;
+pub const MAX_RING_KNOTS: usize = engine::ring::MAX_KNOTS;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -50,9 +52,16 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(ring_example))
 }
 
-/// Rough work of a certificate: re-solved points × one policy-evaluation solve each,
-/// ((K−1)·grid·refine) · S²·(S + A) — a dense LU is S³, building P_π and the Bellman update S²A.
-/// Kink bisections and Φ windows add a little; this is for deciding "small", not for billing.
+/// Rough work of a certificate, for deciding what `?wait=true` waits for (never to refuse):
+///
+///   (K − 1) · grid · refine · (S³/12 + S²·A + 13 000)
+///
+/// The first factor counts the re-solved points (the engine's solve count is within a few
+/// percent of it); per solve, a dense LU costs ~S³ (warm-started policy iteration mostly needs
+/// one), building P_π and the Bellman update ~S²·A, plus a fixed overhead. The weights are
+/// fitted to release-build timings of `examples/time_certify` (dense, A = 3): S = 20, 40, 80,
+/// 160 took 0.14, 0.30, 0.28, 0.99 s against 0.15, 0.22, 0.36, 1.05 s predicted at 3.8 ns a
+/// unit. Sparse kernels are cheaper than this.
 pub fn estimated_cost(input: &PathInput) -> f64 {
     let knots = match &input.path {
         PathSpec::Knots { knots, .. } | PathSpec::Samples { knots } => knots.len(),
@@ -65,7 +74,8 @@ pub fn estimated_cost(input: &PathInput) -> f64 {
         .max(1) as f64;
     let s = input.n_states as f64;
     let a = input.n_actions as f64;
-    knots.saturating_sub(1).max(1) as f64 * grid * refine * s * s * (s + a)
+    let solves = knots.saturating_sub(1).max(1) as f64 * grid * refine;
+    solves * (s * s * s / 12.0 + s * s * a + 13_000.0)
 }
 
 /// Metrics of SPEC §1.7 fed by the pool.
@@ -394,7 +404,7 @@ fn accepted(job: &JobSnapshot, note: Option<String>) -> Response {
 /// Queue a certificate for a path of tabular MDPs.
 ///
 /// The body is validated before anything is queued. With `wait=true` and a small path (estimated
-/// cost ≤ 2e8, see the docs) the answer is 200 with the certificate once it is done.
+/// cost ≤ 5e8, about 2 s; see the docs) the answer is 200 with the certificate once it is done.
 #[utoipa::path(
     post,
     path = "/v1/certificates",
@@ -601,7 +611,7 @@ pub struct RingQuery {
     /// States on the ring (3–400, default 20).
     #[param(value_type = Option<u32>)]
     pub n: Option<String>,
-    /// Knots along τ (2–10001, default 101; n²·3·k ≤ 4e6).
+    /// Knots along τ (2–201, default 101; n²·3·k ≤ 4e6).
     #[param(value_type = Option<u32>)]
     pub k: Option<String>,
 }
@@ -723,7 +733,8 @@ mod tests {
             (query(None, Some("2"), None), "n"),
             (query(None, Some("twenty"), None), "n"),
             (query(None, None, Some("1")), "k"),
-            (query(None, Some("400"), Some("10001")), "k"),
+            (query(None, Some("400"), Some("201")), "k"),
+            (query(None, None, Some("202")), "k"),
         ] {
             let error = ring_params(&q).unwrap_err();
             assert_eq!(error.status, StatusCode::BAD_REQUEST);
@@ -803,10 +814,16 @@ mod tests {
             }))
             .unwrap()
         };
-        // (K−1)·8·16·S²·(S+A) with the defaults: 1·8·16·4·4 = 2048 for K = 2, S = A = 2.
-        assert_eq!(estimated_cost(&input(2, 2, None)), 2048.0);
-        assert_eq!(estimated_cost(&input(3, 2, None)), 4096.0);
-        assert_eq!(estimated_cost(&input(2, 2, Some(4))), 1024.0);
-        assert_eq!(estimated_cost(&input(2, 4, None)), 8.0 * 16.0 * 16.0 * 6.0);
+        // (K−1)·8·16·(S³/12 + S²A + 13000) with the defaults: 128·(8/12 + 8 + 13000) for
+        // K = 2, S = A = 2.
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b;
+        let base = estimated_cost(&input(2, 2, None));
+        assert!(close(base, 128.0 * (8.0 / 12.0 + 8.0 + 13e3)));
+        assert!(close(estimated_cost(&input(3, 2, None)), 2.0 * base));
+        assert!(close(estimated_cost(&input(2, 2, Some(4))), 0.5 * base));
+        assert!(close(
+            estimated_cost(&input(2, 24, None)),
+            128.0 * (24f64.powi(3) / 12.0 + 24.0 * 24.0 * 2.0 + 13e3)
+        ));
     }
 }
