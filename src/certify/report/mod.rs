@@ -483,6 +483,12 @@ fn figure_speed(html: &mut String, cert: &Certificate) {
     let speed = pick(|p| p.speed);
     let resolvent = pick(|p| p.speed_bound_resolvent);
     let lemma = pick(|p| p.speed_bound_lemma);
+    // With ‖P′‖ = 0 (only rewards move) the two bounds are equal and one line hides the other.
+    let coincide = !cert.points.is_empty()
+        && cert.points.iter().all(|p| {
+            let (r, l) = (p.speed_bound_resolvent, p.speed_bound_lemma);
+            (r - l).abs() <= 1e-12 * r.abs().max(l.abs())
+        });
     let y = Axis::fit(
         speed.iter().chain(&resolvent).chain(&lemma).map(|p| p.1),
         true,
@@ -508,7 +514,14 @@ fn figure_speed(html: &mut String, cert: &Certificate) {
     emit(
         html,
         &figure,
-        "How fast the optimal Q-function moves at each τ (exact, by the implicit-function theorem) against the two certified speed bounds computed from the data alone. The gap between the lines is what each bound gives away; at a kink the exact speed can jump.",
+        &format!(
+            "How fast the optimal Q-function moves at each τ (exact, by the implicit-function theorem) against the two certified speed bounds computed from the data alone. The gap between the lines is what each bound gives away; at a kink the exact speed can jump.{}",
+            if coincide {
+                " Here the Lemma 4.2 bound equals the resolvent bound at every point (the transitions do not move, ‖P′‖ = 0), so its line lies under the resolvent one."
+            } else {
+                ""
+            }
+        ),
     );
 }
 
@@ -1049,6 +1062,16 @@ mod tests {
         let inferred = render(&cert);
         // The smallest regular gap of the fixture is at τ = 0.625: 0.5·0.025.
         assert!(inferred.contains("ξ ≤ 0.0125 (inferred)"));
+    }
+
+    #[test]
+    fn coinciding_speed_bounds_are_explained_in_the_caption() {
+        let mut cert = fixture::certificate();
+        assert!(!render(&cert).contains("lies under the resolvent one"));
+        for p in &mut cert.points {
+            p.speed_bound_lemma = p.speed_bound_resolvent;
+        }
+        assert!(render(&cert).contains("lies under the resolvent one"));
     }
 
     #[test]
