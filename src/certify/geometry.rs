@@ -119,6 +119,20 @@ fn combo_norms(
     mark: &mut [bool],
     touched: &mut Vec<usize>,
 ) -> (f64, f64) {
+    if !model.sparse {
+        // dense rows: combine in place and use the dense norm (no index sort)
+        buf.iter_mut().for_each(|x| *x = 0.0);
+        for &(k, c) in terms {
+            if let super::path::Row::Dense(p) = model.row(k, s, a) {
+                for (b, x) in buf.iter_mut().zip(p) {
+                    *b += c * x;
+                }
+            }
+        }
+        let l1: f64 = buf.iter().map(|x| x.abs()).sum();
+        let w1 = if l1 == 0.0 { 0.0 } else { dual.norm(buf) };
+        return (w1, l1);
+    }
     touched.clear();
     for &(k, c) in terms {
         model.row(k, s, a).scatter(c, buf, touched, mark);
