@@ -220,3 +220,70 @@ fn a_switch_is_located_where_the_closed_form_gaps_cross() {
     assert!((c.regular_intervals[1][0] - 0.505).abs() < 1e-8);
     assert!(c.findings.is_empty(), "{:?}", c.findings);
 }
+
+#[test]
+fn the_ellipsoid_and_cone_of_reward_directions_match_their_closed_form() {
+    use htsched::certify::DirectionInput;
+    // θ = rewards of (0,0), (1,1), (0,1). With self-loops and π* = (0, 1):
+    // ∂Q/∂r(0,0) = 10·e(0,0) + 9·e(0,1); ∂Q/∂r(1,1) = 10·e(1,1) + 9·e(1,0); ∂Q/∂r(0,1) = e(0,1).
+    let dir = |name: &str, s: usize, a: usize| {
+        let mut d_rewards = vec![vec![0.0; 2]; 2];
+        d_rewards[s][a] = 1.0;
+        DirectionInput {
+            name: name.into(),
+            at_tau: 0.5,
+            d_rewards,
+            d_transitions: vec![vec![vec![0.0; 2]; 2]; 2],
+        }
+    };
+    let opts = CertifyOptions {
+        directions: Some(vec![dir("r00", 0, 0), dir("r11", 1, 1), dir("r01", 0, 1)]),
+        cone_tolerance: Some(10.0),
+        ..Default::default()
+    };
+    let c = run(&path(&[(0.0, R0), (1.0, R1)], Interpolation::Linear, opts));
+    let e = c.ellipsoid.as_ref().expect("ellipsoid");
+    let g_exact = [[181.0, 0.0, 9.0], [0.0, 181.0, 0.0], [9.0, 0.0, 1.0]];
+    for i in 0..3 {
+        for j in 0..3 {
+            assert!(
+                close(e.g[i][j], g_exact[i][j], 1e-10),
+                "G[{i}][{j}] = {}",
+                e.g[i][j]
+            );
+        }
+    }
+    // eigenvalues of [[181, 9], [9, 1]] and 181
+    let (tr, det) = (182.0f64, 181.0 - 81.0);
+    let disc = (tr * tr / 4.0 - det).sqrt();
+    let mut expect = [tr / 2.0 - disc, 181.0, tr / 2.0 + disc];
+    expect.sort_by(f64::total_cmp);
+    for (l, x) in e.eigenvalues.iter().zip(expect) {
+        assert!(close(*l, x, 1e-10), "λ {l} vs {x}");
+    }
+    for (r, l) in e.radii.iter().zip(&e.eigenvalues) {
+        assert!(close(*r, 0.1 / l.sqrt(), 1e-12));
+    }
+    assert!(close(e.trace_exact, 363.0, 1e-10));
+    // ‖Jz‖² = 181 + 181 + 1 + 2·9·z₀z₂: the Hutchinson mean is within 18 of 363
+    assert!(
+        (e.trace_hutchinson - 363.0).abs() <= 18.0,
+        "{}",
+        e.trace_hutchinson
+    );
+    let cone = c.cone.as_ref().expect("cone");
+    assert_eq!(cone.active.len(), 2);
+    let ok: Vec<(String, bool)> = cone
+        .feasible
+        .iter()
+        .map(|f| (f.direction.clone(), f.ok))
+        .collect();
+    assert_eq!(
+        ok,
+        vec![
+            ("r00".into(), true),
+            ("r11".into(), true),
+            ("r01".into(), false)
+        ]
+    );
+}
