@@ -1,6 +1,8 @@
 //! The engine against hand-derived values on 2-state, 2-action paths with self-loops, where
 //! V*(s) = max_a r(s,a)/(1−γ) and Q*(s,a) = r(s,a) + γV*(s) in closed form.
 
+#![allow(clippy::needless_range_loop)]
+
 use htsched::certify::{
     certify, Certificate, CertifyOptions, Interpolation, KnotInput, Metric, NoProgress, PathInput,
     PathSpec, TransitionsInput,
