@@ -289,3 +289,19 @@ fn the_ellipsoid_and_cone_of_reward_directions_match_their_closed_form() {
         ]
     );
 }
+
+#[test]
+fn the_input_digest_is_the_sha256_of_the_canonical_json() {
+    use sha2::{Digest, Sha256};
+    let p = path(
+        &[(0.0, R0), (1.0, R1)],
+        Interpolation::Linear,
+        CertifyOptions::default(),
+    );
+    let expect: String = Sha256::digest(serde_json::to_vec(&p).unwrap())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    assert_eq!(htsched::certify::engine::input_digest(&p), expect);
+    assert_eq!(run(&p).meta.input_sha256, expect);
+}

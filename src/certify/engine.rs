@@ -35,10 +35,26 @@ use super::{Progress, ENGINE_VERSION};
 pub const PHI_SUBINTERVALS: usize = 64;
 
 /// SHA-256 of the canonical input (serde_json of the parsed input), hex.
+/// Streams the JSON into the hasher, so a large dense input is never held twice.
 pub fn input_digest(input: &PathInput) -> String {
-    let bytes = serde_json::to_vec(input).expect("a parsed input serialises");
-    let d = Sha256::digest(&bytes);
-    d.iter().map(|b| format!("{b:02x}")).collect()
+    struct HashWriter(Sha256);
+    impl std::io::Write for HashWriter {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            self.0.update(buf);
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+    let mut w = std::io::BufWriter::with_capacity(1 << 16, HashWriter(Sha256::new()));
+    serde_json::to_writer(&mut w, input).expect("a parsed input serialises");
+    let h = w
+        .into_inner()
+        .ok()
+        .expect("flush into a hasher cannot fail")
+        .0;
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Validation only.
