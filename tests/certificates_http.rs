@@ -263,6 +263,9 @@ async fn wait_true_on_a_large_path_answers_202_without_waiting() {
             .await
             .unwrap();
         assert_eq!(deleted.status(), StatusCode::NO_CONTENT);
+        let (status, _) =
+            get_json(&app, &format!("/v1/certificates/{}", id.as_str().unwrap())).await;
+        assert_eq!(status, StatusCode::NOT_FOUND);
     }
     app.stop().await;
 }
@@ -373,6 +376,18 @@ async fn bad_paths_are_refused_with_a_message_that_names_the_culprit() {
     }
     let (status, error) = refused_with(&app, "{\"gamma\": 0.9".into()).await;
     assert_eq!(status, StatusCode::BAD_REQUEST, "{error}");
+    let form = app
+        .client
+        .post(app.url("/v1/certificates"))
+        .header("content-type", "application/x-www-form-urlencoded")
+        .body(small_path().to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(form.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    // Nothing refused was queued.
+    let text = metrics(&app).await;
+    assert!(text.contains("htsched_certificate_queue_depth 0"), "{text}");
     app.stop().await;
 }
 
