@@ -61,9 +61,12 @@ impl AppState {
             max_session_bytes: config.limits.max_session_bytes,
         })
         .with_history_len(config.limits.history_len);
-        let certificates = JobQueue::new(config.certify.workers, config.certify.queue_capacity);
+        let metrics = Arc::new(Metrics::new(config.metrics.per_session));
+        let certificates = JobQueue::new(config.certify.workers, config.certify.queue_capacity)
+            .with_keep_finished(config.certify.keep_finished);
+        certificates.set_observer(metrics.clone());
         AppState {
-            metrics: Arc::new(Metrics::new(config.metrics.per_session)),
+            metrics,
             sessions: Arc::new(sessions),
             certificates: Arc::new(certificates),
             shutdown: Shutdown::default(),

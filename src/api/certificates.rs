@@ -94,13 +94,8 @@ impl JobObserver for Metrics {
     }
 }
 
-/// The pool, with the server's metrics and `keep_finished` attached. `startup` builds the pool
-/// with `JobQueue::new(workers, capacity)` only, so both are wired here on first use (cheap
-/// and idempotent).
+/// The pool (built in `startup` with the server's metrics and `keep_finished` attached).
 fn pool(state: &AppState) -> &Arc<JobQueue> {
-    let queue = &state.certificates;
-    queue.set_keep_finished(state.config.certify.keep_finished);
-    let _ = queue.set_observer(state.metrics.clone());
     &state.certificates
 }
 

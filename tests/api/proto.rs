@@ -275,98 +275,22 @@ fn every_resolved_config_field_is_accepted_back_as_input() {
     assert_eq!(input, resolved);
 }
 
+/// A real certificate with every optional part present (directions give the ellipsoid and the
+/// cone, `include_q` the values), so the check follows whatever the engine emits.
 fn full_certificate() -> Certificate {
-    let interval = IntervalReport {
-        tau0: 0.0,
-        tau1: 1.0,
-        pl: 1.0,
-        curv: 2.0,
-        phi: 0.5,
-        theorem_bound: 9.0,
-        resolvent_bound: 3.0,
-        speed_integral: 1.5,
-        true_drift: 1.0,
-    };
-    Certificate {
-        meta: Meta {
-            input_sha256: "00".into(),
-            engine_version: "0".into(),
-            wall_ms: 1.0,
-            max_bellman_residual: 1e-12,
-            w1: "exact".into(),
-            lipschitz_scale: 1.0,
-            gamma: 0.9,
-            n_states: 2,
-            n_actions: 2,
-        },
-        summary: Summary {
-            pl: 1.0,
-            curv: 2.0,
-            phi: 0.5,
-            theorem_bound: 9.0,
-            resolvent_bound: 3.0,
-            speed_integral: 1.5,
-            true_drift: 1.0,
-            n_kinks: 1,
-            regular_fraction: 0.9,
-        },
-        points: vec![PointReport {
-            tau: 0.0,
-            gap: 0.1,
-            speed: 1.0,
-            speed_bound_resolvent: 2.0,
-            speed_bound_lemma: 3.0,
-            curvature: 0.1,
-            regular: true,
-        }],
-        kinks: vec![KinkReport {
-            tau: 0.5,
-            states: vec![1],
-            from_action: 0,
-            to_action: 1,
-            phi: 0.2,
-        }],
-        regular_intervals: vec![[0.0, 0.4]],
-        segments: vec![interval.clone()],
-        prefixes: vec![interval],
-        tubes: vec![TubeReport {
-            origin: 0.0,
-            epsilon: 0.1,
-            order: "first".into(),
-            lower: 0.0,
-            upper: 0.2,
-            coverage: 1.0,
-            efficiency: 0.8,
-        }],
-        gap_safe: vec![GapSafeReport {
-            origin: 0.0,
-            epsilon: 0.1,
-            certified: Some([0.0, 0.1]),
-            verified: None,
-        }],
-        ellipsoid: Some(EllipsoidReport {
-            at_tau: 0.0,
-            names: vec!["x".into()],
-            g: vec![vec![1.0]],
-            eigenvalues: vec![1.0],
-            axes: vec![vec![1.0]],
-            radii: vec![0.1],
-            trace_hutchinson: 1.0,
-        }),
-        cone: Some(ConeReport {
-            active: vec![ActiveConstraint {
-                state: 0,
-                best: 0,
-                second: 1,
-                normal: vec![1.0],
-            }],
-            feasible: vec![DirectionFeasibility {
-                direction: "x".into(),
-                ok: true,
-            }],
-        }),
-        q: Some(vec![vec![vec![0.0, 1.0]]]),
-    }
+    let input = json!({
+        "gamma": 0.9, "n_states": 2, "n_actions": 2,
+        "path": {"kind": "knots", "interpolation": "linear", "knots": [
+            {"tau": 0.0, "rewards": [[1.0, 0.0], [0.0, 0.5]],
+             "transitions": [[[0.9, 0.1], [0.1, 0.9]], [[0.5, 0.5], [0.2, 0.8]]]},
+            {"tau": 1.0, "rewards": [[0.0, 1.0], [0.3, 0.5]],
+             "transitions": [[[0.8, 0.2], [0.1, 0.9]], [[0.5, 0.5], [0.3, 0.7]]]}]},
+        "options": {"grid": 4, "refine": 2, "tube_epsilons": [0.5], "include_q": true, "directions": [
+            {"name": "d", "at_tau": 0.25, "d_rewards": [[1.0, 0.0], [0.0, 0.0]],
+             "d_transitions": [[[0.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]]}]}
+    });
+    let input: htsched::certify::PathInput = serde_json::from_value(input).expect("a valid input");
+    htsched::certify::certify(&input, &htsched::certify::NoProgress).expect("certifies")
 }
 
 #[test]
