@@ -94,7 +94,7 @@ impl From<RegimeArg> for RingRegime {
 /// `htsched certify`: parse and validate the path exactly as `POST /v1/certificates` does,
 /// compute the certificate (a progress bar on standard error when it is a terminal), write the
 /// JSON to `--out` or standard output and the HTML report to `--report`.
-pub fn certify_command(args: &CertifyArgs) -> anyhow_like::Result {
+pub fn certify_command(args: &CertifyArgs) -> CommandResult {
     let bytes = if args.path.as_os_str() == "-" {
         let mut bytes = Vec::new();
         std::io::stdin()
@@ -169,7 +169,7 @@ impl Progress for BarProgress {
 }
 
 /// `htsched example ring`: print the path JSON to standard output.
-pub fn example_command(example: &ExampleCommand) -> anyhow_like::Result {
+pub fn example_command(example: &ExampleCommand) -> CommandResult {
     match example {
         ExampleCommand::Ring { regime, n, k } => {
             let path = certify::ring_example((*regime).into(), *n, *k)?;
@@ -182,7 +182,5 @@ pub fn example_command(example: &ExampleCommand) -> anyhow_like::Result {
     }
 }
 
-/// CLI commands report errors as text on standard error and exit non-zero.
-pub mod anyhow_like {
-    pub type Result = std::result::Result<(), Box<dyn std::error::Error + Send + Sync>>;
-}
+/// What a command returns: errors are printed on standard error and the exit code is non-zero.
+pub type CommandResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;

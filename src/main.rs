@@ -22,7 +22,7 @@ fn main() -> std::process::ExitCode {
     }
 }
 
-fn serve(args: ServeArgs) -> htsched::cli::anyhow_like::Result {
+fn serve(args: ServeArgs) -> htsched::cli::CommandResult {
     let mut config = Config::load(args.config.as_deref())?;
     if let Some(bind) = args.bind {
         config.server.bind = bind;

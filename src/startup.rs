@@ -43,10 +43,6 @@ impl Shutdown {
         self.0.send_replace(true);
     }
 
-    pub fn is_triggered(&self) -> bool {
-        *self.0.borrow()
-    }
-
     /// Resolves once `trigger` has been called (at once if it already was).
     pub async fn wait(&self) {
         let mut receiver = self.0.subscribe();
