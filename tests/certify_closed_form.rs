@@ -291,17 +291,56 @@ fn the_ellipsoid_and_cone_of_reward_directions_match_their_closed_form() {
 }
 
 #[test]
-fn the_input_digest_is_the_sha256_of_the_canonical_json() {
+fn the_input_digest_follows_the_documented_encoding() {
     use sha2::{Digest, Sha256};
     let p = path(
         &[(0.0, R0), (1.0, R1)],
         Interpolation::Linear,
         CertifyOptions::default(),
     );
-    let expect: String = Sha256::digest(serde_json::to_vec(&p).unwrap())
+    // engine::input_digest's doc comment, byte by byte
+    let mut bytes = b"htsched-input/2\n".to_vec();
+    bytes.extend_from_slice(
+        concat!(
+            r#"{"gamma":0.9,"n_states":2,"n_actions":2,"metric":"discrete","#,
+            r#""options":{"grid":null,"refine":null,"xi":null,"delta":null,"kink_window":null,"#,
+            r#""tube_epsilons":null,"tube_origins":null,"lipschitz_scale":null,"directions":null,"#,
+            r#""include_q":false},"path":{"kind":"knots","interpolation":"linear","taus":[0.0,1.0]}}"#,
+            "\n"
+        )
+        .as_bytes(),
+    );
+    for r in [R0, R1] {
+        for x in r.iter().flatten() {
+            bytes.extend_from_slice(&x.to_le_bytes());
+        }
+        bytes.push(b'D');
+        for x in [1.0f64, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0] {
+            bytes.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    let expect: String = Sha256::digest(&bytes)
         .iter()
         .map(|b| format!("{b:02x}"))
         .collect();
     assert_eq!(htsched::certify::engine::input_digest(&p), expect);
     assert_eq!(run(&p).meta.input_sha256, expect);
+}
+
+#[test]
+fn the_input_digest_ignores_json_spelling_and_sees_every_number() {
+    let digest = |text: &str| {
+        let p: PathInput = serde_json::from_str(text).expect("valid input");
+        htsched::certify::engine::input_digest(&p)
+    };
+    let a = r#"{"gamma":0.9,"n_states":2,"n_actions":1,"path":{"kind":"knots","knots":[
+        {"tau":0,"rewards":[[1],[0]],"transitions":[[[0.5,0.5]],[[0,1]]]},
+        {"tau":1,"rewards":[[2],[1]],"transitions":[[[0.5,0.5]],[[1,0]]]}]}}"#;
+    let b = r#"{ "n_actions": 1, "path": { "knots": [
+        { "transitions": [[[5e-1, 0.50]], [[0.0, 1.0]]], "rewards": [[1.0], [0.0]], "tau": 0.0 },
+        { "tau": 1e0, "rewards": [[2.0], [1.0]], "transitions": [[[0.5, 0.5]], [[1.0, 0.0]]] } ],
+        "kind": "knots" }, "gamma": 9e-1, "n_states": 2 }"#;
+    let c = a.replace("[[2],[1]]", "[[2],[1.0000000000000002]]");
+    assert_eq!(digest(a), digest(b));
+    assert_ne!(digest(a), digest(&c));
 }

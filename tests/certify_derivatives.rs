@@ -30,7 +30,7 @@ fn check(p: &PathInput, tau: f64) {
     let mut solver = Solver::new(&model);
     let l = model.locus(tau);
     let sol = solver.solve(&l, None).unwrap();
-    let d = solver.derivatives(&sol, &sol.pi).unwrap();
+    let d = solver.derivatives(&sol).unwrap();
     let mut q_at = |t: f64| {
         let lt = model.locus_on(t, l.seg);
         let s = solver.solve(&lt, Some(&sol.pi)).unwrap();

@@ -128,6 +128,12 @@ impl DualNorm {
         self.n
     }
 
+    /// Whether this is the discrete metric, where ‖ξ‖_{W1*} = max(ξ⁺ mass, ξ⁻ mass) needs no
+    /// vector (callers fold it into the pass that forms ξ).
+    pub fn is_discrete(&self) -> bool {
+        matches!(self.kind, Kind::Discrete)
+    }
+
     pub fn method(&self) -> W1Method {
         match self.kind {
             Kind::MatrixSurrogate { .. } => W1Method::Surrogate,

@@ -18,12 +18,14 @@
 // index loops over (s, a) mirror the formulas
 #![allow(clippy::needless_range_loop)]
 
+use std::time::Instant;
+
 use super::dual_norm::{oscillation, DualNorm};
 use super::error::Result;
 use super::input::Interpolation;
 use super::options::Options;
-use super::path::Model;
-use super::solver::{Solution, Solver};
+use super::path::{Locus, Model};
+use super::solver::{Derivatives, Solution, Solver};
 use super::Progress;
 
 /// Bisection tolerance on τ for kinks and ξ-crossings.
@@ -99,6 +101,9 @@ pub struct Walk {
     /// sup over solved nodes of max(Lip_d(V*), ½ osc(V*)).
     pub lipschitz_estimate: f64,
     pub origin_gap: Vec<f64>,
+    /// Milliseconds spent on the segment norms and the nodes.
+    pub segment_norms_ms: f64,
+    pub nodes_ms: f64,
 }
 
 fn inf_dist(a: &[f64], b: &[f64]) -> f64 {
@@ -120,14 +125,28 @@ fn combo_norms(
     touched: &mut Vec<usize>,
 ) -> (f64, f64) {
     if !model.sparse {
-        // dense rows: combine in place and use the dense norm (no index sort)
-        buf.iter_mut().for_each(|x| *x = 0.0);
-        for &(k, c) in terms {
-            if let super::path::Row::Dense(p) = model.row(k, s, a) {
-                for (b, x) in buf.iter_mut().zip(p) {
-                    *b += c * x;
-                }
+        let rows: Vec<(&[f64], f64)> = terms
+            .iter()
+            .map(|&(k, c)| match model.row(k, s, a) {
+                super::path::Row::Dense(p) => (p, c),
+                super::path::Row::Sparse(_) => unreachable!("dense model"),
+            })
+            .collect();
+        let (p0, c0) = rows[0];
+        for (b, x) in buf.iter_mut().zip(p0) {
+            *b = c0 * x;
+        }
+        for &(p, c) in &rows[1..] {
+            for (b, x) in buf.iter_mut().zip(p) {
+                *b += c * x;
             }
+        }
+        if dual.is_discrete() {
+            // the norm is max(positive mass, negative mass): no second look at ξ
+            let (pos, neg) = buf.iter().fold((0.0f64, 0.0f64), |(p, n), &x| {
+                (p + x.max(0.0), n - x.min(0.0))
+            });
+            return (pos.max(neg), pos + neg);
         }
         let l1: f64 = buf.iter().map(|x| x.abs()).sum();
         let w1 = if l1 == 0.0 { 0.0 } else { dual.norm(buf) };
@@ -292,7 +311,8 @@ struct Walker<'s, 'm, 'a> {
     solver: &'s mut Solver<'m, 'a>,
     dual: &'s DualNorm,
     opts: &'s Options,
-    origin_q: Vec<Vec<f64>>,
+    /// Q* of every node, in node order, until the deviations from the origins are taken.
+    node_q: Vec<Vec<f64>>,
     nodes: Vec<Node>,
     kinks: Vec<Kink>,
     lip: f64,
@@ -303,11 +323,10 @@ impl Walker<'_, '_, '_> {
         self.dual.lipschitz(v).max(0.5 * oscillation(v))
     }
 
-    /// Differentiates a solution and records it as a node.
-    fn push(&mut self, sol: &Solution, kind: NodeKind, coarse: Option<usize>) -> Result<()> {
-        let d = self.solver.derivatives(sol, &sol.pi)?;
+    /// Records a solved, differentiated point as a node.
+    fn record(&mut self, sol: &Solution, d: &Derivatives, kind: NodeKind, coarse: Option<usize>) {
         self.lip = self.lip.max(self.lipschitz_of(&sol.v));
-        let dev = self.origin_q.iter().map(|q| inf_dist(q, &sol.q)).collect();
+        self.node_q.push(sol.q.clone());
         self.nodes.push(Node {
             tau: sol.locus.tau,
             seg: sol.locus.seg,
@@ -319,9 +338,8 @@ impl Walker<'_, '_, '_> {
             v1_inf: d.v1_inf,
             kind,
             coarse,
-            dev,
+            dev: Vec::new(),
         });
-        Ok(())
     }
 
     fn solve_at(&mut self, tau: f64, seg: usize, warm: &[usize]) -> Result<Solution> {
@@ -330,11 +348,12 @@ impl Walker<'_, '_, '_> {
     }
 
     /// Between two solutions on one segment: locate every switch of π* (in order), then every
-    /// crossing of g = ξ between the resulting policy-constant pieces, and push the bracket ends
-    /// as nodes (not `b` itself).
-    fn between(&mut self, a: &Solution, b: &Solution) -> Result<()> {
+    /// crossing of g = ξ between the resulting policy-constant pieces, and return the bracket
+    /// ends in τ order (not `a` or `b` themselves).
+    fn between(&mut self, a: &Solution, b: &Solution) -> Result<Vec<(Solution, NodeKind)>> {
+        let mut out = Vec::new();
         if b.locus.tau <= a.locus.tau {
-            return Ok(());
+            return Ok(out);
         }
         let seg = a.locus.seg;
         // chain of (left, right) bracket pairs
@@ -378,7 +397,7 @@ impl Walker<'_, '_, '_> {
         for i in 0..last {
             let (x, y) = (&chain[i], &chain[i + 1]);
             if i > 0 {
-                self.push(x, NodeKind::Kink, None)?;
+                out.push((x.clone(), NodeKind::Kink));
             }
             let (rx, ry) = (x.gap >= xi, y.gap >= xi);
             if rx != ry && y.locus.tau > x.locus.tau {
@@ -393,11 +412,11 @@ impl Walker<'_, '_, '_> {
                         h = s;
                     }
                 }
-                self.push(&l, NodeKind::Crossing, None)?;
-                self.push(&h, NodeKind::Crossing, None)?;
+                out.push((l, NodeKind::Crossing));
+                out.push((h, NodeKind::Crossing));
             }
         }
-        Ok(())
+        Ok(out)
     }
 }
 
@@ -410,24 +429,16 @@ pub fn walk(
     progress_span: (f64, f64),
 ) -> Result<Walk> {
     let model = solver.model();
+    let clock = Instant::now();
     let (segments, jumps) = segment_data(model, dual);
-    // origins first: their Q* anchors every node's deviation
-    let mut origin_q = Vec::new();
-    let mut origin_gap = Vec::new();
-    let mut warm: Option<Vec<usize>> = None;
-    for &t in &opts.tube_origins {
-        let l = model.locus(t);
-        let s = solver.solve(&l, warm.as_deref())?;
-        origin_gap.push(s.gap);
-        warm = Some(s.pi.clone());
-        origin_q.push(s.q);
-    }
+    let segment_norms_ms = ms_since(clock);
+    let clock = Instant::now();
     let planned = plan(model, opts);
     let mut w = Walker {
         solver,
         dual,
         opts,
-        origin_q,
+        node_q: Vec::with_capacity(planned.len()),
         nodes: Vec::with_capacity(planned.len()),
         kinks: Vec::new(),
         lip: 0.0,
@@ -435,36 +446,60 @@ pub fn walk(
     let mut knot_q = vec![Vec::new(); model.taus.len()];
     let mut coarse_q = Vec::new();
     let mut n_coarse = 0;
-    let mut prev: Option<Solution> = None;
+    let mut warm: Option<Vec<usize>> = None;
     let total = planned.len().max(1);
-    for (i, p) in planned.iter().enumerate() {
-        let l = model.locus_on(p.tau, p.seg);
-        let sol = w.solver.solve(&l, prev.as_ref().map(|s| s.pi.as_slice()))?;
-        if let Some(a) = &prev {
-            if a.locus.seg == sol.locus.seg {
-                w.between(a, &sol)?;
+    // one segment at a time: its planned points are solved and differentiated as one batch
+    for batch in planned.chunk_by(|a, b| a.seg == b.seg) {
+        let loci: Vec<Locus> = batch.iter().map(|p| model.locus_on(p.tau, p.seg)).collect();
+        let sols = w.solver.solve_many(&loci, warm.as_deref())?;
+        // the planned points in order, each preceded by the event brackets since the last one
+        let mut entries: Vec<(Solution, NodeKind, Option<usize>)> = Vec::new();
+        let mut last_planned: Option<usize> = None;
+        for (p, sol) in batch.iter().zip(sols) {
+            if let Some(a) = last_planned {
+                let events = w.between(&entries[a].0, &sol)?;
+                entries.extend(events.into_iter().map(|(s, k)| (s, k, None)));
             }
-        }
-        let coarse = if p.coarse {
-            n_coarse += 1;
-            if opts.include_q {
-                coarse_q.push(sol.q.clone());
+            let coarse = if p.coarse {
+                n_coarse += 1;
+                if opts.include_q {
+                    coarse_q.push(sol.q.clone());
+                }
+                Some(n_coarse - 1)
+            } else {
+                None
+            };
+            if let Some(k) = p.knot {
+                if knot_q[k].is_empty() {
+                    knot_q[k] = sol.q.clone();
+                }
             }
-            Some(n_coarse - 1)
-        } else {
-            None
-        };
-        if let Some(k) = p.knot {
-            if knot_q[k].is_empty() {
-                knot_q[k] = sol.q.clone();
-            }
+            entries.push((sol, NodeKind::Grid, coarse));
+            last_planned = Some(entries.len() - 1);
         }
-        w.push(&sol, NodeKind::Grid, coarse)?;
-        prev = Some(sol);
-        if i % 16 == 0 {
-            let f = i as f64 / total as f64;
-            progress.report(progress_span.0 + f * (progress_span.1 - progress_span.0));
+        let refs: Vec<&Solution> = entries.iter().map(|e| &e.0).collect();
+        let derivs = w.solver.derivatives_many(&refs)?;
+        for ((sol, kind, coarse), d) in entries.iter().zip(&derivs) {
+            w.record(sol, d, *kind, *coarse);
         }
+        warm = entries.last().map(|e| e.0.pi.clone());
+        let f = w.nodes.len().min(total) as f64 / total as f64;
+        progress.report(progress_span.0 + f * (progress_span.1 - progress_span.0));
+    }
+    // every origin is a node (`plan`): its Q* anchors the deviations of all nodes
+    let mut origin_gap = Vec::with_capacity(opts.tube_origins.len());
+    let mut origin_q: Vec<&[f64]> = Vec::with_capacity(opts.tube_origins.len());
+    for &t in &opts.tube_origins {
+        let i = w
+            .nodes
+            .iter()
+            .position(|n| n.tau == t)
+            .expect("every tube origin is planned as a node");
+        origin_gap.push(w.nodes[i].gap);
+        origin_q.push(&w.node_q[i]);
+    }
+    for (node, q) in w.nodes.iter_mut().zip(&w.node_q) {
+        node.dev = origin_q.iter().map(|o| inf_dist(o, q)).collect();
     }
     Ok(Walk {
         lipschitz_estimate: w.lip,
@@ -475,7 +510,25 @@ pub fn walk(
         knot_q,
         coarse_q,
         origin_gap,
+        segment_norms_ms,
+        nodes_ms: ms_since(clock),
     })
+}
+
+/// Milliseconds since `clock`.
+pub fn ms_since(clock: Instant) -> f64 {
+    clock.elapsed().as_secs_f64() * 1e3
+}
+
+/// Solves points in the order given, batching runs of consecutive points on one segment; each
+/// run is warm-started from the policy of the point before it.
+fn solve_points(solver: &mut Solver, loci: &[Locus]) -> Result<Vec<Solution>> {
+    let mut out: Vec<Solution> = Vec::with_capacity(loci.len());
+    for run in loci.chunk_by(|a, b| a.seg == b.seg) {
+        let warm = out.last().map(|s| s.pi.clone());
+        out.extend(solver.solve_many(run, warm.as_deref())?);
+    }
+    Ok(out)
 }
 
 /// Φ (Def. 4.3): for each kink, ∫ 1/max(g,δ) over [τ_i − ε_i, τ_i + ε_i] by the trapezoid rule on
@@ -506,20 +559,22 @@ pub fn kink_penalties(
             continue;
         }
         let h = 2.0 * eps / n_sub as f64;
-        let mut warm: Option<Vec<usize>> = None;
+        let loci: Vec<Locus> = (0..=n_sub)
+            .map(|j| {
+                let tau = if j == n_sub / 2 {
+                    t
+                } else {
+                    t - eps + h * j as f64
+                };
+                model.locus(tau)
+            })
+            .collect();
+        let sols = solve_points(solver, &loci)?;
         let mut sum = 0.0;
-        for j in 0..=n_sub {
-            let tau = if j == n_sub / 2 {
-                t
-            } else {
-                t - eps + h * j as f64
-            };
-            let l = model.locus(tau);
-            let s = solver.solve(&l, warm.as_deref())?;
+        for (j, s) in sols.iter().enumerate() {
             let f = 1.0 / s.gap.max(opts.delta);
             let wgt = if j == 0 || j == n_sub { 0.5 } else { 1.0 };
             sum += wgt * f * h;
-            warm = Some(s.pi);
         }
         kinks[i].phi = sum;
     }

@@ -59,6 +59,26 @@ pub struct Meta {
     pub tolerances: Tolerances,
     #[serde(default)]
     pub solver: SolverMeta,
+    /// Where `wall_ms` went.
+    #[serde(default)]
+    pub phases_ms: Phases,
+}
+
+/// Wall time of each phase of a certificate, in milliseconds.
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+pub struct Phases {
+    /// model, options and metric validation
+    pub validate: f64,
+    /// W1* and ℓ1 norms of the knot differences (PL, Curv, speed bounds)
+    pub segment_norms: f64,
+    /// every evaluation node: solves, derivatives, kink and crossing bisection
+    pub nodes: f64,
+    /// Φ windows
+    pub phi: f64,
+    /// bounds, tubes, gap-safe sets, ellipsoid and cone
+    pub assemble: f64,
+    /// SHA-256 of the canonical input
+    pub digest: f64,
 }
 
 /// Tolerances the engine used.

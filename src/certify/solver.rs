@@ -1,16 +1,26 @@
 //! Exact solves along the path: policy iteration warm-started from a neighbouring point, linear
 //! solves with (I − γP_π(τ)), and the implicit-function derivatives of SPEC §2.3.
 //!
+//! Batches. Every entry point takes a batch of points on one segment (a single point is a batch
+//! of one). On segment k all points share the two knot kernels, P(τ) = P_k + w(τ)(P_{k+1} − P_k),
+//! so one pass over the kernels serves the whole batch: for a dense model the two S×SA knot
+//! kernels are copied once per segment into contiguous matrices and every product
+//! P(τ_j)X_j is a BLAS-3 product over all columns at once (faer `matmul`), where a point-by-point
+//! walk streams 2·S²·A values per point and per product. Sparse models apply their rows
+//! matrix-free, column by column.
+//!
 //! Linear solves. Every system is A x = b with A = I − γP_π(τ), P_π stochastic, hence
-//! ‖A⁻¹‖∞ ≤ 1/(1−γ) and ‖x − x*‖∞ ≤ ‖b − Ax‖∞/(1−γ): a residual computed matrix-free from the
-//! knot rows is a *certified* error bound, whatever produced x. So the solver keeps one
-//! factorisation (dense faer `partial_piv_lu`, or sparse faer LU with its `SymbolicLu` reused
-//! while the pattern repeats) and uses it as a preconditioner for the stationary iteration
-//! x ← x + F⁻¹(b − A x) at nearby τ (and nearby π). When the iteration stalls it refactors at the
-//! current (τ, π). Along a policy-constant run where P does not move, one factorisation serves
-//! the whole run exactly (one step, zero correction); where P moves slowly, a few O(S²) (dense)
-//! or O(nnz) (sparse) sweeps replace an O(S³) factorisation. Each accepted solution has a
-//! residual ≤ 1e-13·(‖b‖∞ + ‖x‖∞), or is refused (or flagged, see `loose_solves`).
+//! ‖A⁻¹‖∞ ≤ 1/(1−γ) and ‖x − x*‖∞ ≤ ‖b − Ax‖∞/(1−γ): a residual computed from the knot rows is a
+//! *certified* error bound, whatever produced x. So one factorisation F of A at a single
+//! (τ_c, π) — dense faer `partial_piv_lu`, or sparse faer LU with its `SymbolicLu` reused while
+//! the pattern repeats — preconditions the stationary iteration x ← x + F⁻¹(b − A x) for every
+//! column of a batch with that policy, all columns in lockstep (one multi-column product and one
+//! multi-column triangular solve per sweep). Columns that stall (contraction worse than ½ per
+//! sweep, or too many sweeps) get a new factorisation at their median τ, and so on; a column
+//! whose own factorisation does not reach the tolerance is accepted as loose or refused. Along a
+//! policy-constant run where P does not move, one factorisation serves the whole run exactly.
+//! Each accepted solution has a residual ≤ 1e-13·(‖b‖∞ + ‖x‖∞), or is refused (or flagged, see
+//! `loose_solves`).
 //!
 //! Ties in π: an action is kept while it is within `tie_tol` of the best; the converged policy is
 //! then canonicalised to the lowest index within `tie_tol`, so π*(τ) does not depend on the warm
@@ -20,13 +30,14 @@
 // index loops over (s, a) mirror the formulas
 #![allow(clippy::needless_range_loop)]
 
+use faer::linalg::matmul::matmul;
 use faer::linalg::solvers::{PartialPivLu, Solve};
 use faer::sparse::linalg::solvers::{Lu as SpLu, SymbolicLu};
 use faer::sparse::{SparseColMat, Triplet};
-use faer::Mat;
+use faer::{Accum, Mat, MatMut};
 
 use super::error::{CertifyError, Result};
-use super::path::{Locus, Model};
+use super::path::{Locus, Model, Row};
 
 /// Relative residual at which a linear solve is accepted.
 pub const SOLVE_TOL: f64 = 1e-13;
@@ -36,7 +47,12 @@ pub const SOLVE_FAIL_TOL: f64 = 1e-9;
 /// Relative tolerance for ties between actions.
 pub const TIE_TOL: f64 = 1e-12;
 const MAX_PI_ITERS: usize = 500;
+/// Sweeps a column may take with one factorisation before it is handed to a new one.
 const MAX_SWEEPS: usize = 20;
+/// Policies whose S×S kernels are kept for the current segment (dense models).
+const POLICY_CACHE: usize = 4;
+/// Factorisations kept for the current segment.
+const FACTOR_CACHE: usize = 4;
 
 /// One solved point of the path.
 #[derive(Clone, Debug)]
@@ -72,8 +88,10 @@ pub struct Derivatives {
 #[derive(Clone, Debug, Default)]
 pub struct SolveStats {
     pub solves: usize,
+    /// linear systems solved (one per column of a batch)
     pub linear_solves: usize,
     pub factorizations: usize,
+    /// preconditioned corrections, counted per column
     pub sweeps: usize,
     pub pi_iterations: usize,
     pub max_residual: f64,
@@ -81,59 +99,99 @@ pub struct SolveStats {
     pub loose_solves: usize,
 }
 
-enum FactorKind {
-    Dense(PartialPivLu<f64>),
+/// A factorisation of A = I − γP_π(τ_c).
+enum Factor {
+    /// LU of Aᵀ (built column by column from the policy kernels); solves use its transpose.
+    DenseTransposed(PartialPivLu<f64>),
     Sparse(SpLu<usize, f64>),
 }
 
-struct Factor {
-    kind: FactorKind,
-}
-
 impl Factor {
-    fn solve_in_place(&self, b: &mut [f64]) {
-        let n = b.len();
-        let mut m = Mat::<f64>::from_fn(n, 1, |i, _| b[i]);
-        match &self.kind {
-            FactorKind::Dense(lu) => lu.solve_in_place(m.as_mut()),
-            FactorKind::Sparse(lu) => lu.solve_in_place(m.as_mut()),
-        }
-        for (i, x) in b.iter_mut().enumerate() {
-            *x = m[(i, 0)];
+    /// B ← A⁻¹B for every column of B.
+    fn solve_in_place(&self, b: MatMut<'_, f64>) {
+        match self {
+            Factor::DenseTransposed(lu) => lu.solve_transpose_in_place(b),
+            Factor::Sparse(lu) => lu.solve_in_place(b),
         }
     }
+}
+
+struct CachedFactor {
+    pi: Vec<usize>,
+    w: f64,
+    factor: Factor,
+}
+
+/// The two knot kernels of one segment of a dense model, S×SA, column s·A + a = P(·|s,a).
+struct SegmentKernels {
+    seg: usize,
+    k0: Mat<f64>,
+    k1: Mat<f64>,
+}
+
+/// P_{k,π} and P_{k+1,π} of one policy, S×S, column s = P(·|s,π(s)) (that is, Pᵀ).
+struct PolicyKernels {
+    pi: Vec<usize>,
+    p0: Mat<f64>,
+    p1: Mat<f64>,
 }
 
 /// Policy iteration and IFT derivatives over one model.
 pub struct Solver<'m, 'a> {
     model: &'m Model<'a>,
-    factor: Option<Factor>,
+    /// The segment the caches below belong to.
+    cache_seg: Option<usize>,
+    kernels: Option<SegmentKernels>,
+    policies: Vec<PolicyKernels>,
+    factors: Vec<CachedFactor>,
     symbolic: Option<(Vec<usize>, Vec<usize>, SymbolicLu<usize>)>,
     pub stats: SolveStats,
-    /// Seconds the last factorisation took, and seconds spent in correction sweeps since: once
-    /// the sweeps have cost as much as a factorisation, the next solve refactors at its own
-    /// (τ, π). This picks between "one factorisation, many sweeps" and "factor every point" by
-    /// measurement, for dense and sparse alike.
-    factor_secs: f64,
-    sweep_secs: f64,
-    /// Running sup of V*'s Lipschitz data is kept by the caller; this is scratch.
-    buf: Vec<f64>,
 }
 
 fn inf_norm(x: &[f64]) -> f64 {
     x.iter().fold(0.0f64, |m, v| m.max(v.abs()))
 }
 
+/// Columns `cols` of `m`, in that order.
+fn gather(m: &Mat<f64>, cols: &[usize]) -> Mat<f64> {
+    let mut out = Mat::<f64>::zeros(m.nrows(), cols.len());
+    for (c, &j) in cols.iter().enumerate() {
+        out.col_as_slice_mut(c).copy_from_slice(m.col_as_slice(j));
+    }
+    out
+}
+
+/// Groups of `cols` with equal policies, each in the order given.
+fn group_by_policy(cols: &[usize], pis: &[&[usize]]) -> Vec<Vec<usize>> {
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for &j in cols {
+        match groups.iter_mut().find(|g| pis[g[0]] == pis[j]) {
+            Some(g) => g.push(j),
+            None => groups.push(vec![j]),
+        }
+    }
+    groups
+}
+
+fn same_segment(loci: &[Locus]) -> usize {
+    let seg = loci[0].seg;
+    debug_assert!(
+        loci.iter().all(|l| l.seg == seg),
+        "a batch spans one segment"
+    );
+    seg
+}
+
 impl<'m, 'a> Solver<'m, 'a> {
     pub fn new(model: &'m Model<'a>) -> Self {
         Solver {
             model,
-            factor: None,
+            cache_seg: None,
+            kernels: None,
+            policies: Vec::new(),
+            factors: Vec::new(),
             symbolic: None,
-            factor_secs: 0.0,
-            sweep_secs: 0.0,
             stats: SolveStats::default(),
-            buf: vec![0.0; model.n_states],
         }
     }
 
@@ -141,59 +199,115 @@ impl<'m, 'a> Solver<'m, 'a> {
         self.model
     }
 
-    /// Solves the MDP at τ = `l.tau` by policy iteration from `warm` (or the greedy policy of r).
+    /// Solves the MDP at one point by policy iteration from `warm` (or the greedy policy of r).
     pub fn solve(&mut self, l: &Locus, warm: Option<&[usize]>) -> Result<Solution> {
+        let mut v = self.solve_many(std::slice::from_ref(l), warm)?;
+        Ok(v.pop().expect("one point in, one out"))
+    }
+
+    /// Solves the MDP at every point of `loci` (all on one segment), each by policy iteration
+    /// from `warm` (or the greedy policy of r), in lockstep: each iteration evaluates every
+    /// unconverged policy and forms all their Q = r + γPV in one pass over the kernels.
+    pub fn solve_many(&mut self, loci: &[Locus], warm: Option<&[usize]>) -> Result<Vec<Solution>> {
+        if loci.is_empty() {
+            return Ok(Vec::new());
+        }
         let m = self.model;
         let (S, A, g) = (m.n_states, m.n_actions, m.gamma);
-        let mut r = vec![0.0; S * A];
-        m.reward(l, &mut r);
-        let mut pi: Vec<usize> = match warm {
-            Some(p) => p.to_vec(),
-            None => (0..S)
-                .map(|s| argmax_lowest(&r[s * A..(s + 1) * A]))
-                .collect(),
-        };
-        let mut q = vec![0.0; S * A];
-        let mut dpv = vec![0.0; S * A];
-        let mut v;
+        let n = loci.len();
+        let rewards: Vec<Vec<f64>> = loci
+            .iter()
+            .map(|l| {
+                let mut r = vec![0.0; S * A];
+                m.reward(l, &mut r);
+                r
+            })
+            .collect();
+        let mut pis: Vec<Vec<usize>> = rewards
+            .iter()
+            .map(|r| match warm {
+                Some(p) => p.to_vec(),
+                None => (0..S)
+                    .map(|s| argmax_lowest(&r[s * A..(s + 1) * A]))
+                    .collect(),
+            })
+            .collect();
+        let mut out: Vec<Option<Solution>> = vec![None; n];
+        let mut active: Vec<usize> = (0..n).collect();
         let mut iters = 0;
-        loop {
-            let rpi: Vec<f64> = (0..S).map(|s| r[s * A + pi[s]]).collect();
-            v = self.linear_solve(l, &pi, &rpi)?;
-            m.apply_kernel(l, &v, Some(&mut q), Some(&mut dpv));
-            for i in 0..S * A {
-                q[i] = r[i] + g * q[i];
-            }
+        while !active.is_empty() {
             iters += 1;
-            let mut changed = false;
-            for s in 0..S {
-                let qs = &q[s * A..(s + 1) * A];
-                let best = qs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let tol = TIE_TOL * (1.0 + best.abs());
-                if qs[pi[s]] < best - tol {
-                    pi[s] = (0..A).find(|&a| qs[a] >= best - tol).unwrap_or(0);
-                    changed = true;
-                }
-            }
-            if !changed {
-                break;
-            }
-            if iters >= MAX_PI_ITERS {
+            if iters > MAX_PI_ITERS {
                 return Err(CertifyError::Numerical {
                     message: format!(
                         "policy iteration did not converge at τ={} in {MAX_PI_ITERS} steps",
-                        l.tau
+                        loci[active[0]].tau
                     ),
                 });
             }
+            self.stats.pi_iterations += active.len();
+            let act_loci: Vec<Locus> = active.iter().map(|&j| loci[j]).collect();
+            let act_pis: Vec<&[usize]> = active.iter().map(|&j| pis[j].as_slice()).collect();
+            let b = Mat::<f64>::from_fn(S, active.len(), |s, c| {
+                rewards[active[c]][s * A + act_pis[c][s]]
+            });
+            let v = self.solve_grouped(&act_loci, &act_pis, &b)?;
+            let (pv, dpv) = self.kernel_apply(&act_loci, &v);
+            let mut still = Vec::new();
+            for (c, &j) in active.iter().enumerate() {
+                let r = &rewards[j];
+                let q: Vec<f64> = pv
+                    .col_as_slice(c)
+                    .iter()
+                    .zip(r)
+                    .map(|(p, r)| r + g * p)
+                    .collect();
+                let pi = &mut pis[j];
+                let mut changed = false;
+                for s in 0..S {
+                    let qs = &q[s * A..(s + 1) * A];
+                    let best = qs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let tol = TIE_TOL * (1.0 + best.abs());
+                    if qs[pi[s]] < best - tol {
+                        pi[s] = (0..A).find(|&a| qs[a] >= best - tol).unwrap_or(0);
+                        changed = true;
+                    }
+                }
+                if changed {
+                    still.push(j);
+                } else {
+                    out[j] = Some(self.finish(
+                        loci[j],
+                        q,
+                        v.col_as_slice(c).to_vec(),
+                        dpv.col_as_slice(c).to_vec(),
+                    )?);
+                }
+            }
+            active = still;
         }
-        self.stats.pi_iterations += iters;
-        self.stats.solves += 1;
-        // canonical tie-break: lowest action index within the tie tolerance.
+        self.stats.solves += n;
+        Ok(out
+            .into_iter()
+            .map(|s| s.expect("every point converged"))
+            .collect())
+    }
+
+    /// The converged point: canonical tie-break, gap and Bellman residual.
+    fn finish(
+        &mut self,
+        l: Locus,
+        q: Vec<f64>,
+        mut v: Vec<f64>,
+        dpv: Vec<f64>,
+    ) -> Result<Solution> {
+        let m = self.model;
+        let (S, A, g) = (m.n_states, m.n_actions, m.gamma);
         // Bellman residual: with Q = r + γPV for the solver's V and m = max_a Q,
         // TQ − Q = γP(m − V), so ‖TQ − Q‖∞ ≤ γ‖m − V‖∞ (P stochastic): an exact bound in O(S)
         // that also measures the linear solve's accuracy, since m(s) − V(s) ≥ Q(s,π(s)) − V(s)
         // is the residual of (I − γP_π)V = r_π at s.
+        let mut pi = vec![0; S];
         let mut gap = f64::INFINITY;
         let mut res = 0.0f64;
         for s in 0..S {
@@ -220,7 +334,7 @@ impl<'m, 'a> Solver<'m, 'a> {
         }
         self.stats.max_residual = self.stats.max_residual.max(res);
         Ok(Solution {
-            locus: *l,
+            locus: l,
             q,
             v,
             pi,
@@ -230,222 +344,456 @@ impl<'m, 'a> Solver<'m, 'a> {
         })
     }
 
-    /// Exact derivatives of Q*_τ at a solved point, with the policy `pi` held fixed
+    /// Exact derivatives of Q*_τ at a solved point with its policy held fixed.
+    pub fn derivatives(&mut self, sol: &Solution) -> Result<Derivatives> {
+        let mut d = self.derivatives_many(&[sol])?;
+        Ok(d.pop().expect("one point in, one out"))
+    }
+
+    /// Exact derivatives at solved points of one segment, each with its own policy held fixed
     /// (SPEC §2.3): (I−γP_π)V' = r'_π + γ(P'V)_π, Q' = r' + γ(P'V + PV');
     /// (I−γP_π)V'' = r''_π + γ(P''V + 2P'V')_π, Q'' = r'' + γ(P''V + 2P'V' + PV'').
-    pub fn derivatives(&mut self, sol: &Solution, pi: &[usize]) -> Result<Derivatives> {
+    pub fn derivatives_many(&mut self, sols: &[&Solution]) -> Result<Vec<Derivatives>> {
+        if sols.is_empty() {
+            return Ok(Vec::new());
+        }
         let m = self.model;
         let (S, A, g) = (m.n_states, m.n_actions, m.gamma);
-        let l = &sol.locus;
-        let (c1, c2) = (l.wt.c1, l.wt.c2);
-        let dr = m.reward_delta(l.seg);
-        let b1: Vec<f64> = (0..S)
-            .map(|s| {
-                let i = s * A + pi[s];
-                c1 * dr[i] + g * c1 * sol.dpv[i]
+        let loci: Vec<Locus> = sols.iter().map(|s| s.locus).collect();
+        let pis: Vec<&[usize]> = sols.iter().map(|s| s.pi.as_slice()).collect();
+        let dr = m.reward_delta(same_segment(&loci));
+        let n = sols.len();
+        let b1 = Mat::<f64>::from_fn(S, n, |s, j| {
+            let (c1, i) = (loci[j].wt.c1, s * A + pis[j][s]);
+            c1 * dr[i] + g * c1 * sols[j].dpv[i]
+        });
+        let v1 = self.solve_grouped(&loci, &pis, &b1)?;
+        let (pv1, dpv1) = self.kernel_apply(&loci, &v1);
+        let b2 = Mat::<f64>::from_fn(S, n, |s, j| {
+            let (c1, c2, i) = (loci[j].wt.c1, loci[j].wt.c2, s * A + pis[j][s]);
+            c2 * dr[i] + g * (c2 * sols[j].dpv[i] + 2.0 * c1 * dpv1[(i, j)])
+        });
+        let v2 = self.solve_grouped(&loci, &pis, &b2)?;
+        let (pv2, _) = self.kernel_apply(&loci, &v2);
+        Ok((0..n)
+            .map(|j| {
+                let (c1, c2, dpv) = (loci[j].wt.c1, loci[j].wt.c2, &sols[j].dpv);
+                let q1: Vec<f64> = (0..S * A)
+                    .map(|i| c1 * dr[i] + g * (c1 * dpv[i] + pv1[(i, j)]))
+                    .collect();
+                let q2: Vec<f64> = (0..S * A)
+                    .map(|i| c2 * dr[i] + g * (c2 * dpv[i] + 2.0 * c1 * dpv1[(i, j)] + pv2[(i, j)]))
+                    .collect();
+                Derivatives {
+                    speed: inf_norm(&q1),
+                    kappa: inf_norm(&q2),
+                    v1_inf: inf_norm(v1.col_as_slice(j)),
+                    q1,
+                    q2,
+                }
             })
-            .collect();
-        let v1 = self.linear_solve(l, pi, &b1)?;
-        let mut pv1 = vec![0.0; S * A];
-        let mut dpv1 = vec![0.0; S * A];
-        m.apply_kernel(l, &v1, Some(&mut pv1), Some(&mut dpv1));
-        let q1: Vec<f64> = (0..S * A)
-            .map(|i| c1 * dr[i] + g * (c1 * sol.dpv[i] + pv1[i]))
-            .collect();
-        let b2: Vec<f64> = (0..S)
-            .map(|s| {
-                let i = s * A + pi[s];
-                c2 * dr[i] + g * (c2 * sol.dpv[i] + 2.0 * c1 * dpv1[i])
-            })
-            .collect();
-        let v2 = self.linear_solve(l, pi, &b2)?;
-        let mut pv2 = vec![0.0; S * A];
-        m.apply_kernel(l, &v2, Some(&mut pv2), None);
-        let q2: Vec<f64> = (0..S * A)
-            .map(|i| c2 * dr[i] + g * (c2 * sol.dpv[i] + 2.0 * c1 * dpv1[i] + pv2[i]))
-            .collect();
-        Ok(Derivatives {
-            speed: inf_norm(&q1),
-            kappa: inf_norm(&q2),
-            v1_inf: inf_norm(&v1),
-            q1,
-            q2,
-        })
+            .collect())
     }
 
-    /// r − A x for A = I − γP_π(τ), matrix-free.
-    fn residual(&mut self, l: &Locus, pi: &[usize], x: &[f64], b: &[f64], out: &mut [f64]) {
-        let g = self.model.gamma;
-        self.model.apply_policy_kernel(l, pi, x, &mut self.buf);
-        for i in 0..x.len() {
-            out[i] = b[i] - (x[i] - g * self.buf[i]);
-        }
-    }
-
-    /// Solves (I − γP_π(τ)) x = b to a certified relative residual (module docs).
+    /// Solves (I − γP_π(τ)) x = b at one point to a certified relative residual.
     pub fn linear_solve(&mut self, l: &Locus, pi: &[usize], b: &[f64]) -> Result<Vec<f64>> {
-        self.stats.linear_solves += 1;
-        let n = b.len();
-        let bn = inf_norm(b);
-        let mut res = vec![0.0; n];
-        if bn == 0.0 {
-            return Ok(vec![0.0; n]);
-        }
-        // 1) iterate with the factorisation we have, unless its sweeps have cost a factorisation
-        if self.factor.is_some() && self.sweep_secs <= self.factor_secs {
-            let t = std::time::Instant::now();
-            let x = self.iterate(l, pi, b, bn, &mut res, MAX_SWEEPS)?;
-            self.sweep_secs += t.elapsed().as_secs_f64();
-            if let Some(x) = x {
-                return Ok(x);
+        let bm = Mat::<f64>::from_fn(b.len(), 1, |i, _| b[i]);
+        let x = self.linear_solve_many(pi, std::slice::from_ref(l), &bm)?;
+        Ok(x.col_as_slice(0).to_vec())
+    }
+
+    /// Column j of the answer solves (I − γP_{π_j}(τ_j)) x = b_j; columns are grouped by policy.
+    fn solve_grouped(
+        &mut self,
+        loci: &[Locus],
+        pis: &[&[usize]],
+        b: &Mat<f64>,
+    ) -> Result<Mat<f64>> {
+        let all: Vec<usize> = (0..loci.len()).collect();
+        let mut x = Mat::<f64>::zeros(b.nrows(), b.ncols());
+        for group in group_by_policy(&all, pis) {
+            let gl: Vec<Locus> = group.iter().map(|&j| loci[j]).collect();
+            let xg = self.linear_solve_many(pis[group[0]], &gl, &gather(b, &group))?;
+            for (c, &j) in group.iter().enumerate() {
+                x.col_as_slice_mut(j).copy_from_slice(xg.col_as_slice(c));
             }
         }
-        // 2) refactor at (τ, π) and refine
-        self.factorize(l, pi)?;
-        if let Some(x) = self.iterate(l, pi, b, bn, &mut res, 4)? {
-            return Ok(x);
-        }
-        // 3) accept a loose solve, or refuse
-        let f = self.factor.as_ref().expect("just factorised");
-        let mut x = b.to_vec();
-        f.solve_in_place(&mut x);
-        self.residual(l, pi, &x, b, &mut res);
-        let rel = inf_norm(&res) / (bn + inf_norm(&x));
-        if rel.is_finite() && rel <= SOLVE_FAIL_TOL {
-            self.stats.loose_solves += 1;
-            self.stats.max_linear_residual = self.stats.max_linear_residual.max(rel);
-            return Ok(x);
-        }
-        Err(CertifyError::Numerical {
-            message: format!(
-                "linear solve with I − γP_π at τ={} has relative residual {rel:e}",
-                l.tau
-            ),
-        })
+        Ok(x)
     }
 
-    /// Preconditioned stationary iteration; `None` when it stalls or runs out of sweeps.
+    /// Column j of the answer solves (I − γP_π(τ_j)) x = b_j (one policy, one segment), each to
+    /// a certified relative residual (module docs).
+    pub fn linear_solve_many(
+        &mut self,
+        pi: &[usize],
+        loci: &[Locus],
+        b: &Mat<f64>,
+    ) -> Result<Mat<f64>> {
+        let seg = same_segment(loci);
+        self.load_segment(seg);
+        let m = loci.len();
+        self.stats.linear_solves += m;
+        let bn: Vec<f64> = (0..m).map(|j| inf_norm(b.col_as_slice(j))).collect();
+        let mut x = Mat::<f64>::zeros(b.nrows(), m);
+        let mut pending: Vec<usize> = (0..m).filter(|&j| bn[j] > 0.0).collect();
+        let mut reuse = true;
+        while !pending.is_empty() {
+            pending.sort_by(|&i, &j| loci[i].wt.w.total_cmp(&loci[j].wt.w));
+            let centre = pending[pending.len() / 2];
+            let w = loci[centre].wt.w;
+            let cached = if reuse {
+                self.nearest_factor(pi, w)
+            } else {
+                None
+            };
+            reuse = false;
+            let (fi, fresh) = match cached {
+                Some(fi) => (fi, false),
+                None => (self.factorize(pi, &loci[centre])?, true),
+            };
+            let stalled = self.iterate(fi, pi, loci, &pending, b, &bn, &mut x)?;
+            pending = Vec::with_capacity(stalled.len());
+            for (j, rel) in stalled {
+                if fresh && j == centre {
+                    // its own factorisation did not reach SOLVE_TOL: loose, or refused
+                    if rel.is_finite() && rel <= SOLVE_FAIL_TOL {
+                        self.stats.loose_solves += 1;
+                        self.stats.max_linear_residual = self.stats.max_linear_residual.max(rel);
+                    } else {
+                        return Err(CertifyError::Numerical {
+                            message: format!(
+                                "linear solve with I − γP_π at τ={} has relative residual {rel:e}",
+                                loci[j].tau
+                            ),
+                        });
+                    }
+                } else {
+                    pending.push(j);
+                }
+            }
+        }
+        Ok(x)
+    }
+
+    /// The cached factorisation of this policy nearest in w.
+    fn nearest_factor(&self, pi: &[usize], w: f64) -> Option<usize> {
+        self.factors
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| f.pi == pi)
+            .min_by(|(_, a), (_, b)| (a.w - w).abs().total_cmp(&(b.w - w).abs()))
+            .map(|(i, _)| i)
+    }
+
+    /// Preconditioned stationary iteration of columns `cols` in lockstep with factor `fi`.
+    /// Converged columns are written to `x`; the rest (stalled, or out of sweeps) are written
+    /// too, as they stand, and returned with their relative residual.
+    #[allow(clippy::too_many_arguments)]
     fn iterate(
         &mut self,
-        l: &Locus,
+        fi: usize,
         pi: &[usize],
-        b: &[f64],
-        bn: f64,
-        res: &mut [f64],
-        max_sweeps: usize,
-    ) -> Result<Option<Vec<f64>>> {
-        let mut x = b.to_vec();
-        self.factor.as_ref().expect("factor").solve_in_place(&mut x);
-        let mut prev = f64::INFINITY;
-        for _ in 0..max_sweeps {
-            self.residual(l, pi, &x, b, res);
-            let rn = inf_norm(res);
-            let xn = inf_norm(&x);
-            if !rn.is_finite() || !xn.is_finite() {
-                return Ok(None);
+        loci: &[Locus],
+        cols: &[usize],
+        b: &Mat<f64>,
+        bn: &[f64],
+        x: &mut Mat<f64>,
+    ) -> Result<Vec<(usize, f64)>> {
+        let pk = if self.model.sparse {
+            None
+        } else {
+            Some(self.policy_index(pi))
+        };
+        let factor = &self.factors[fi].factor;
+        let n = b.nrows();
+        let mut act: Vec<usize> = cols.to_vec();
+        let mut ba = gather(b, &act);
+        let mut xa = ba.clone();
+        factor.solve_in_place(xa.as_mut());
+        let mut prev = vec![f64::INFINITY; act.len()];
+        let mut stalled = Vec::new();
+        for sweep in 0..=MAX_SWEEPS {
+            let la: Vec<Locus> = act.iter().map(|&j| loci[j]).collect();
+            let y = policy_apply(self.model, pk.map(|i| &self.policies[i]), pi, &la, &xa);
+            let mut r = Mat::<f64>::zeros(n, act.len());
+            let mut keep = Vec::new();
+            for c in 0..act.len() {
+                let (xc, yc, bc) = (xa.col_as_slice(c), y.col_as_slice(c), ba.col_as_slice(c));
+                let rc = r.col_as_slice_mut(c);
+                let g = self.model.gamma;
+                for i in 0..n {
+                    rc[i] = bc[i] - (xc[i] - g * yc[i]);
+                }
+                let (rn, xn) = (inf_norm(rc), inf_norm(xc));
+                let j = act[c];
+                let rel = rn / (bn[j] + xn);
+                if rn.is_finite() && xn.is_finite() && rel <= SOLVE_TOL {
+                    self.stats.max_linear_residual = self.stats.max_linear_residual.max(rel);
+                    x.col_as_slice_mut(j).copy_from_slice(xc);
+                } else if !rn.is_finite()
+                    || !xn.is_finite()
+                    || rn > 0.5 * prev[c]
+                    || sweep == MAX_SWEEPS
+                {
+                    x.col_as_slice_mut(j).copy_from_slice(xc);
+                    stalled.push((j, if rel.is_finite() { rel } else { f64::INFINITY }));
+                } else {
+                    prev[c] = rn;
+                    keep.push(c);
+                }
             }
-            let rel = rn / (bn + xn);
-            if rel <= SOLVE_TOL {
-                self.stats.max_linear_residual = self.stats.max_linear_residual.max(rel);
-                return Ok(Some(x));
+            if keep.is_empty() {
+                break;
             }
-            // stalled: contraction worse than 1/2 per sweep
-            if rn > 0.5 * prev {
-                return Ok(None);
-            }
-            prev = rn;
-            self.factor.as_ref().expect("factor").solve_in_place(res);
-            self.stats.sweeps += 1;
-            for i in 0..x.len() {
-                x[i] += res[i];
+            let mut ra = gather(&r, &keep);
+            xa = gather(&xa, &keep);
+            ba = gather(&ba, &keep);
+            prev = keep.iter().map(|&c| prev[c]).collect();
+            act = keep.iter().map(|&c| act[c]).collect();
+            factor.solve_in_place(ra.as_mut());
+            self.stats.sweeps += act.len();
+            for c in 0..act.len() {
+                for (xi, ri) in xa.col_as_slice_mut(c).iter_mut().zip(ra.col_as_slice(c)) {
+                    *xi += ri;
+                }
             }
         }
-        Ok(None)
+        Ok(stalled)
     }
 
-    fn factorize(&mut self, l: &Locus, pi: &[usize]) -> Result<()> {
-        let t = std::time::Instant::now();
-        self.factorize_inner(l, pi)?;
-        self.factor_secs = t.elapsed().as_secs_f64();
-        self.sweep_secs = 0.0;
-        Ok(())
-    }
-
-    fn factorize_inner(&mut self, l: &Locus, pi: &[usize]) -> Result<()> {
+    /// (P_τj X_j, ΔP X_j) for every column j (points of one segment), SA×n each.
+    pub fn kernel_apply(&mut self, loci: &[Locus], x: &Mat<f64>) -> (Mat<f64>, Mat<f64>) {
+        let seg = same_segment(loci);
+        self.load_segment(seg);
         let m = self.model;
-        let (S, g, w) = (m.n_states, m.gamma, l.wt.w);
+        let SA = m.n_states * m.n_actions;
+        let n = loci.len();
+        let mut pv = Mat::<f64>::zeros(SA, n);
+        let mut dpv = Mat::<f64>::zeros(SA, n);
+        match &self.kernels {
+            Some(k) => {
+                let par = faer::get_global_parallelism();
+                matmul(
+                    pv.as_mut(),
+                    Accum::Replace,
+                    k.k0.transpose(),
+                    x.as_ref(),
+                    1.0,
+                    par,
+                );
+                matmul(
+                    dpv.as_mut(),
+                    Accum::Replace,
+                    k.k1.transpose(),
+                    x.as_ref(),
+                    1.0,
+                    par,
+                );
+                for (j, l) in loci.iter().enumerate() {
+                    let w = l.wt.w;
+                    let (p, d) = (pv.col_as_slice_mut(j), dpv.col_as_slice_mut(j));
+                    for i in 0..SA {
+                        // p holds P_k x and d holds P_{k+1} x
+                        let delta = d[i] - p[i];
+                        d[i] = delta;
+                        p[i] += w * delta;
+                    }
+                }
+            }
+            None => {
+                for (j, l) in loci.iter().enumerate() {
+                    let mut pj = vec![0.0; SA];
+                    let mut dj = vec![0.0; SA];
+                    m.apply_kernel(l, x.col_as_slice(j), Some(&mut pj), Some(&mut dj));
+                    pv.col_as_slice_mut(j).copy_from_slice(&pj);
+                    dpv.col_as_slice_mut(j).copy_from_slice(&dj);
+                }
+            }
+        }
+        (pv, dpv)
+    }
+
+    /// Makes the caches belong to segment `seg`: a dense model's two knot kernels are copied
+    /// into contiguous matrices (reusing the right knot when moving to the next segment).
+    fn load_segment(&mut self, seg: usize) {
+        if self.cache_seg == Some(seg) {
+            return;
+        }
+        self.cache_seg = Some(seg);
+        self.policies.clear();
+        self.factors.clear();
+        if self.model.sparse {
+            return;
+        }
+        let k0 = match self.kernels.take() {
+            Some(k) if k.seg + 1 == seg => k.k1,
+            _ => self.knot_matrix(seg),
+        };
+        let k1 = self.knot_matrix(seg + 1);
+        self.kernels = Some(SegmentKernels { seg, k0, k1 });
+    }
+
+    fn knot_matrix(&self, k: usize) -> Mat<f64> {
+        let (S, A) = (self.model.n_states, self.model.n_actions);
+        let mut out = Mat::<f64>::zeros(S, S * A);
+        for s in 0..S {
+            for a in 0..A {
+                if let Row::Dense(p) = self.model.row(k, s, a) {
+                    out.col_as_slice_mut(s * A + a).copy_from_slice(p);
+                }
+            }
+        }
+        out
+    }
+
+    /// Index of this policy's kernels on the current segment (dense models).
+    fn policy_index(&mut self, pi: &[usize]) -> usize {
+        if let Some(i) = self.policies.iter().position(|p| p.pi == pi) {
+            return i;
+        }
+        if self.policies.len() >= POLICY_CACHE {
+            self.policies.remove(0);
+        }
+        let k = self.kernels.as_ref().expect("dense kernels loaded");
+        let (S, A) = (self.model.n_states, self.model.n_actions);
+        let pick = |m: &Mat<f64>| {
+            let mut out = Mat::<f64>::zeros(S, S);
+            for s in 0..S {
+                out.col_as_slice_mut(s)
+                    .copy_from_slice(m.col_as_slice(s * A + pi[s]));
+            }
+            out
+        };
+        let (p0, p1) = (pick(&k.k0), pick(&k.k1));
+        self.policies.push(PolicyKernels {
+            pi: pi.to_vec(),
+            p0,
+            p1,
+        });
+        self.policies.len() - 1
+    }
+
+    /// Factorises I − γP_π(τ) at `l` and caches it; returns its index.
+    fn factorize(&mut self, pi: &[usize], l: &Locus) -> Result<usize> {
         self.stats.factorizations += 1;
-        let kind = if !m.sparse {
-            let rows: Vec<(&[f64], &[f64])> = (0..S)
-                .map(|s| {
-                    let r0 = match m.row(l.seg, s, pi[s]) {
-                        super::path::Row::Dense(p) => p,
-                        super::path::Row::Sparse(_) => unreachable!("dense model"),
-                    };
-                    let r1 = match m.row(l.seg + 1, s, pi[s]) {
-                        super::path::Row::Dense(p) => p,
-                        super::path::Row::Sparse(_) => unreachable!("dense model"),
-                    };
-                    (r0, r1)
-                })
-                .collect();
-            let a = Mat::<f64>::from_fn(S, S, |i, j| {
-                let (r0, r1) = rows[i];
-                let p = r0[j] + w * (r1[j] - r0[j]);
+        let factor = if self.model.sparse {
+            self.factorize_sparse(pi, l)?
+        } else {
+            let i = self.policy_index(pi);
+            let (p0, p1) = (&self.policies[i].p0, &self.policies[i].p1);
+            let (g, w) = (self.model.gamma, l.wt.w);
+            // column s of p0/p1 is row s of P_π, so this is Aᵀ
+            let at = Mat::<f64>::from_fn(p0.nrows(), p0.ncols(), |i, j| {
+                let p = p0[(i, j)] + w * (p1[(i, j)] - p0[(i, j)]);
                 (if i == j { 1.0 } else { 0.0 }) - g * p
             });
-            FactorKind::Dense(a.partial_piv_lu())
-        } else {
-            let mut buf = vec![0.0; S];
-            let mut mark = vec![false; S];
-            let mut touched = Vec::new();
-            let mut trip = Vec::new();
-            for s in 0..S {
-                touched.clear();
-                mark[s] = true;
-                touched.push(s);
-                buf[s] = 0.0;
-                m.row(l.seg, s, pi[s])
-                    .scatter(1.0 - w, &mut buf, &mut touched, &mut mark);
-                m.row(l.seg + 1, s, pi[s])
-                    .scatter(w, &mut buf, &mut touched, &mut mark);
-                for &j in touched.iter() {
-                    let val = (if j == s { 1.0 } else { 0.0 }) - g * buf[j];
-                    trip.push(Triplet::new(s, j, val));
-                    buf[j] = 0.0;
-                    mark[j] = false;
-                }
-            }
-            let a =
-                SparseColMat::<usize, f64>::try_new_from_triplets(S, S, &trip).map_err(|e| {
-                    CertifyError::Numerical {
-                        message: format!("building the sparse system at τ={}: {e:?}", l.tau),
-                    }
-                })?;
-            let cp = a.symbolic().col_ptr();
-            let ri = a.symbolic().row_idx();
-            let reuse = match &self.symbolic {
-                Some((c, r, _)) => c.as_slice() == cp && r.as_slice() == ri,
-                None => false,
-            };
-            if !reuse {
-                let sym =
-                    SymbolicLu::try_new(a.symbolic()).map_err(|e| CertifyError::Numerical {
-                        message: format!("symbolic LU at τ={}: {e:?}", l.tau),
-                    })?;
-                self.symbolic = Some((cp.to_vec(), ri.to_vec(), sym));
-            }
-            let sym = self.symbolic.as_ref().expect("set above").2.clone();
-            let lu = SpLu::try_new_with_symbolic(sym, a.as_ref()).map_err(|e| {
-                CertifyError::Numerical {
-                    message: format!("sparse LU at τ={}: {e:?}", l.tau),
-                }
-            })?;
-            FactorKind::Sparse(lu)
+            Factor::DenseTransposed(at.partial_piv_lu())
         };
-        self.factor = Some(Factor { kind });
-        Ok(())
+        if self.factors.len() >= FACTOR_CACHE {
+            self.factors.remove(0);
+        }
+        self.factors.push(CachedFactor {
+            pi: pi.to_vec(),
+            w: l.wt.w,
+            factor,
+        });
+        Ok(self.factors.len() - 1)
     }
+
+    fn factorize_sparse(&mut self, pi: &[usize], l: &Locus) -> Result<Factor> {
+        let m = self.model;
+        let (S, g, w) = (m.n_states, m.gamma, l.wt.w);
+        let mut buf = vec![0.0; S];
+        let mut mark = vec![false; S];
+        let mut touched = Vec::new();
+        let mut trip = Vec::new();
+        for s in 0..S {
+            touched.clear();
+            mark[s] = true;
+            touched.push(s);
+            buf[s] = 0.0;
+            m.row(l.seg, s, pi[s])
+                .scatter(1.0 - w, &mut buf, &mut touched, &mut mark);
+            m.row(l.seg + 1, s, pi[s])
+                .scatter(w, &mut buf, &mut touched, &mut mark);
+            for &j in touched.iter() {
+                let val = (if j == s { 1.0 } else { 0.0 }) - g * buf[j];
+                trip.push(Triplet::new(s, j, val));
+                buf[j] = 0.0;
+                mark[j] = false;
+            }
+        }
+        let a = SparseColMat::<usize, f64>::try_new_from_triplets(S, S, &trip).map_err(|e| {
+            CertifyError::Numerical {
+                message: format!("building the sparse system at τ={}: {e:?}", l.tau),
+            }
+        })?;
+        let cp = a.symbolic().col_ptr();
+        let ri = a.symbolic().row_idx();
+        let reuse = match &self.symbolic {
+            Some((c, r, _)) => c.as_slice() == cp && r.as_slice() == ri,
+            None => false,
+        };
+        if !reuse {
+            let sym = SymbolicLu::try_new(a.symbolic()).map_err(|e| CertifyError::Numerical {
+                message: format!("symbolic LU at τ={}: {e:?}", l.tau),
+            })?;
+            self.symbolic = Some((cp.to_vec(), ri.to_vec(), sym));
+        }
+        let sym = self.symbolic.as_ref().expect("set above").2.clone();
+        let lu =
+            SpLu::try_new_with_symbolic(sym, a.as_ref()).map_err(|e| CertifyError::Numerical {
+                message: format!("sparse LU at τ={}: {e:?}", l.tau),
+            })?;
+        Ok(Factor::Sparse(lu))
+    }
+}
+
+/// Y_j = P_π(τ_j) X_j for every column: two BLAS-3 products with the policy kernels (dense), or
+/// matrix-free from the knot rows (sparse).
+fn policy_apply(
+    model: &Model,
+    kernels: Option<&PolicyKernels>,
+    pi: &[usize],
+    loci: &[Locus],
+    x: &Mat<f64>,
+) -> Mat<f64> {
+    let (n, m) = (x.nrows(), x.ncols());
+    let mut y = Mat::<f64>::zeros(n, m);
+    match kernels {
+        Some(k) => {
+            let par = faer::get_global_parallelism();
+            let mut y1 = Mat::<f64>::zeros(n, m);
+            matmul(
+                y.as_mut(),
+                Accum::Replace,
+                k.p0.transpose(),
+                x.as_ref(),
+                1.0,
+                par,
+            );
+            matmul(
+                y1.as_mut(),
+                Accum::Replace,
+                k.p1.transpose(),
+                x.as_ref(),
+                1.0,
+                par,
+            );
+            for (j, l) in loci.iter().enumerate() {
+                let w = l.wt.w;
+                for (a, b) in y.col_as_slice_mut(j).iter_mut().zip(y1.col_as_slice(j)) {
+                    *a += w * (b - *a);
+                }
+            }
+        }
+        None => {
+            for (j, l) in loci.iter().enumerate() {
+                model.apply_policy_kernel(l, pi, x.col_as_slice(j), y.col_as_slice_mut(j));
+            }
+        }
+    }
+    y
 }
 
 fn argmax_lowest(x: &[f64]) -> usize {
