@@ -95,6 +95,7 @@ impl From<RegimeArg> for RingRegime {
 /// compute the certificate (a progress bar on standard error when it is a terminal), write the
 /// JSON to `--out` or standard output and the HTML report to `--report`.
 pub fn certify_command(args: &CertifyArgs) -> CommandResult {
+    let clock = std::time::Instant::now();
     let bytes = if args.path.as_os_str() == "-" {
         let mut bytes = Vec::new();
         std::io::stdin()
@@ -109,6 +110,13 @@ pub fn certify_command(args: &CertifyArgs) -> CommandResult {
         Some(field) => format!("{}: {} (field `{field}`)", args.path.display(), e.message),
         None => format!("{}: {}", args.path.display(), e.message),
     })?;
+    // the text of a dense path is ~3× its numbers: do not hold it while the engine runs
+    let size_mb = bytes.len() as f64 / 1e6;
+    drop(bytes);
+    eprintln!(
+        "read, parsed and validated {size_mb:.1} MB in {:.2} s",
+        clock.elapsed().as_secs_f64()
+    );
     let bar = std::io::stderr().is_terminal().then(|| {
         let bar = ProgressBar::new(1000);
         bar.set_style(

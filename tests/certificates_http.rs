@@ -362,6 +362,49 @@ async fn bad_paths_are_refused_with_a_message_that_names_the_culprit() {
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{error}");
     assert_eq!(error["code"], "invalid_json");
     assert_eq!(error["field"], "path.knots[0].rewards[1][0]", "{error}");
+    // Inside the kernels, and in `path` itself, types are named at the element that is wrong.
+    let cases: [(&str, Mutation, &str, &str); 4] = [
+        (
+            "a probability given as a string",
+            |p| p["path"]["knots"][0]["transitions"][1][0][1] = json!("half"),
+            "path.knots[0].transitions[1][0][1]",
+            "a probability or an [s', p] pair",
+        ),
+        (
+            "a sparse row among dense ones",
+            |p| p["path"]["knots"][1]["transitions"][1][0] = json!([[0, 1.0]]),
+            "path.knots[1].transitions[1][0]",
+            "entry 0 is an [s', p] pair where this knot's transitions hold probabilities",
+        ),
+        (
+            "a sparse entry with three numbers",
+            |p| p["path"]["knots"][1]["transitions"] = json!([[[[0, 0.5, 1]]]]),
+            "path.knots[1].transitions[0][0][0]",
+            "[s', p] pair",
+        ),
+        (
+            "samples with an interpolation",
+            |p| {
+                p["path"]["kind"] = json!("samples");
+                p["path"]["interpolation"] = json!("smoothstep");
+            },
+            "path",
+            "samples are always read as linear",
+        ),
+    ];
+    for (what, mutate, field, words) in cases {
+        let mut path = small_path();
+        mutate(&mut path);
+        let (status, error) = refused_with(&app, path.to_string()).await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{what}: {error}");
+        assert_eq!(error["code"], "invalid_json", "{what}: {error}");
+        assert_eq!(error["field"], field, "{what}: {error}");
+        let message = error["message"].as_str().unwrap_or_default();
+        assert!(
+            message.contains(words),
+            "{what}: `{message}` lacks `{words}`"
+        );
+    }
 
     // Tokens JSON does not allow, and numbers beyond f64, are syntax errors at a named field.
     let text = small_path().to_string();

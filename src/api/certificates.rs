@@ -219,6 +219,12 @@ async fn json_off_runtime<T: Serialize + Send + 'static>(
 /// Parse the uploaded path, naming the JSON path of the first error, then validate it with the
 /// engine (which names τ, state, action and field).
 pub fn parse_path_input(bytes: &[u8]) -> Result<PathInput, ApiError> {
+    // Fast path: plain serde_json. Only a refused body is decoded again with path tracking,
+    // which costs about a third more on a large dense path.
+    if let Ok(input) = serde_json::from_slice::<PathInput>(bytes) {
+        engine::validate(&input)?;
+        return Ok(input);
+    }
     let mut deserializer = serde_json::Deserializer::from_slice(bytes);
     let input: PathInput =
         serde_path_to_error::deserialize(&mut deserializer).map_err(|error| {

@@ -31,8 +31,16 @@ pub enum Metric {
     Matrix(Vec<Vec<f64>>),
 }
 
+/// `path`: `{kind: "knots", knots, interpolation?}` or `{kind: "samples", knots}`. Decoded
+/// through [`PathWire`] rather than as an internally tagged enum, which serde would buffer whole
+/// (every number of every kernel) before looking at `kind`.
 #[derive(Clone, Debug, Deserialize, Serialize)]
-#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+#[serde(
+    tag = "kind",
+    rename_all = "lowercase",
+    deny_unknown_fields,
+    try_from = "PathWire"
+)]
 pub enum PathSpec {
     Knots {
         knots: Vec<KnotInput>,
@@ -42,6 +50,40 @@ pub enum PathSpec {
     Samples {
         knots: Vec<KnotInput>,
     },
+}
+
+/// The wire form of [`PathSpec`]: a plain struct, decoded as it streams.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PathWire {
+    kind: PathKind,
+    knots: Vec<KnotInput>,
+    interpolation: Option<Interpolation>,
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum PathKind {
+    Knots,
+    Samples,
+}
+
+impl TryFrom<PathWire> for PathSpec {
+    type Error = String;
+
+    fn try_from(w: PathWire) -> Result<Self, String> {
+        match (w.kind, w.interpolation) {
+            (PathKind::Knots, interpolation) => Ok(PathSpec::Knots {
+                knots: w.knots,
+                interpolation: interpolation.unwrap_or_default(),
+            }),
+            (PathKind::Samples, None) => Ok(PathSpec::Samples { knots: w.knots }),
+            (PathKind::Samples, Some(_)) => Err(
+                "`interpolation` belongs to kind \"knots\": samples are always read as linear"
+                    .into(),
+            ),
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq)]
@@ -62,11 +104,230 @@ pub struct KnotInput {
 }
 
 /// Dense S×A×S, or per (s,a) a sparse row of `[s', p]` pairs.
-#[derive(Clone, Debug, Deserialize, Serialize)]
+///
+/// Deserialised by hand (`kernel_wire`): the first entry that is a number or a pair fixes the
+/// layout of the whole knot, and every other entry must agree. An untagged enum would have serde
+/// buffer the whole kernel and try each layout in turn.
+#[derive(Clone, Debug, Serialize)]
 #[serde(untagged)]
 pub enum TransitionsInput {
     Dense(Vec<Vec<Vec<f64>>>),
     Sparse(Vec<Vec<Vec<(usize, f64)>>>),
+}
+
+impl<'de> Deserialize<'de> for TransitionsInput {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        kernel_wire::deserialize(d)
+    }
+}
+
+mod kernel_wire {
+    use std::cell::Cell;
+    use std::fmt;
+
+    use serde::de::{self, DeserializeSeed, SeqAccess, Visitor};
+
+    use super::TransitionsInput;
+
+    #[derive(Clone, Copy, PartialEq, Eq)]
+    enum Layout {
+        Dense,
+        Sparse,
+    }
+
+    /// One entry of a row: a probability (dense) or an `[s', p]` pair (sparse).
+    enum Entry {
+        Prob(f64),
+        Pair(usize, f64),
+    }
+
+    /// A row; empty rows wait for the layout of the others.
+    enum Row {
+        Dense(Vec<f64>),
+        Sparse(Vec<(usize, f64)>),
+        Empty,
+    }
+
+    pub fn deserialize<'de, D: de::Deserializer<'de>>(d: D) -> Result<TransitionsInput, D::Error> {
+        let layout = Cell::new(None);
+        let states = d.deserialize_seq(Many {
+            layout: &layout,
+            what: "states",
+            item: |l| StateSeed { layout: l },
+        })?;
+        Ok(match layout.get() {
+            Some(Layout::Sparse) => TransitionsInput::Sparse(
+                states
+                    .into_iter()
+                    .map(|rows| rows.into_iter().map(Row::into_sparse).collect())
+                    .collect(),
+            ),
+            _ => TransitionsInput::Dense(
+                states
+                    .into_iter()
+                    .map(|rows| rows.into_iter().map(Row::into_dense).collect())
+                    .collect(),
+            ),
+        })
+    }
+
+    impl Row {
+        fn into_dense(self) -> Vec<f64> {
+            match self {
+                Row::Dense(v) => v,
+                _ => Vec::new(),
+            }
+        }
+        fn into_sparse(self) -> Vec<(usize, f64)> {
+            match self {
+                Row::Sparse(v) => v,
+                _ => Vec::new(),
+            }
+        }
+    }
+
+    /// A sequence whose items are decoded by seeds sharing the layout cell.
+    struct Many<'l, F> {
+        layout: &'l Cell<Option<Layout>>,
+        what: &'static str,
+        item: F,
+    }
+
+    impl<'de, 'l, F, S> Visitor<'de> for Many<'l, F>
+    where
+        F: Fn(&'l Cell<Option<Layout>>) -> S,
+        S: DeserializeSeed<'de>,
+    {
+        type Value = Vec<S::Value>;
+
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            write!(f, "a list of {}", self.what)
+        }
+
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
+            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0));
+            while let Some(x) = seq.next_element_seed((self.item)(self.layout))? {
+                out.push(x);
+            }
+            Ok(out)
+        }
+    }
+
+    struct StateSeed<'l> {
+        layout: &'l Cell<Option<Layout>>,
+    }
+
+    impl<'de> DeserializeSeed<'de> for StateSeed<'_> {
+        type Value = Vec<Row>;
+
+        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<Vec<Row>, D::Error> {
+            d.deserialize_seq(Many {
+                layout: self.layout,
+                what: "actions (one transition row each)",
+                item: |l| RowSeed { layout: l },
+            })
+        }
+    }
+
+    struct RowSeed<'l> {
+        layout: &'l Cell<Option<Layout>>,
+    }
+
+    impl<'de> DeserializeSeed<'de> for RowSeed<'_> {
+        type Value = Row;
+
+        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<Row, D::Error> {
+            d.deserialize_seq(self)
+        }
+    }
+
+    impl<'de> Visitor<'de> for RowSeed<'_> {
+        type Value = Row;
+
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            f.write_str("a transition row: S probabilities, or a list of [s', p] pairs")
+        }
+
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Row, A::Error> {
+            let mut dense = Vec::new();
+            let mut sparse = Vec::new();
+            let mut j = 0;
+            while let Some(e) = seq.next_element::<Entry>()? {
+                let (layout, which) = match e {
+                    Entry::Prob(p) => {
+                        dense.push(p);
+                        (Layout::Dense, "a probability")
+                    }
+                    Entry::Pair(j, p) => {
+                        sparse.push((j, p));
+                        (Layout::Sparse, "an [s', p] pair")
+                    }
+                };
+                match self.layout.get() {
+                    None => self.layout.set(Some(layout)),
+                    Some(l) if l != layout => {
+                        let expected = match l {
+                            Layout::Dense => "probabilities (dense rows)",
+                            Layout::Sparse => "[s', p] pairs (sparse rows)",
+                        };
+                        return Err(de::Error::custom(format!(
+                            "entry {j} is {which} where this knot's transitions hold \
+                             {expected}: every row of a knot uses one layout"
+                        )));
+                    }
+                    _ => {}
+                }
+                j += 1;
+            }
+            Ok(match (dense.is_empty(), sparse.is_empty()) {
+                (false, _) => Row::Dense(dense),
+                (_, false) => Row::Sparse(sparse),
+                _ => Row::Empty,
+            })
+        }
+    }
+
+    impl<'de> de::Deserialize<'de> for Entry {
+        fn deserialize<D: de::Deserializer<'de>>(d: D) -> Result<Entry, D::Error> {
+            d.deserialize_any(EntryVisitor)
+        }
+    }
+
+    struct EntryVisitor;
+
+    impl<'de> Visitor<'de> for EntryVisitor {
+        type Value = Entry;
+
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            f.write_str("a probability or an [s', p] pair")
+        }
+
+        fn visit_f64<E: de::Error>(self, x: f64) -> Result<Entry, E> {
+            Ok(Entry::Prob(x))
+        }
+
+        fn visit_u64<E: de::Error>(self, x: u64) -> Result<Entry, E> {
+            Ok(Entry::Prob(x as f64))
+        }
+
+        fn visit_i64<E: de::Error>(self, x: i64) -> Result<Entry, E> {
+            Ok(Entry::Prob(x as f64))
+        }
+
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Entry, A::Error> {
+            let pair = "an [s', p] pair: a next-state index and a probability";
+            let j: usize = seq
+                .next_element()?
+                .ok_or_else(|| de::Error::invalid_length(0, &pair))?;
+            let p: f64 = seq
+                .next_element()?
+                .ok_or_else(|| de::Error::invalid_length(1, &pair))?;
+            if seq.next_element::<de::IgnoredAny>()?.is_some() {
+                return Err(de::Error::invalid_length(3, &pair));
+            }
+            Ok(Entry::Pair(j, p))
+        }
+    }
 }
 
 #[derive(Clone, Debug, Default, Deserialize, Serialize)]
