@@ -462,12 +462,15 @@ pub fn run(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
             sweeps: st.sweeps,
             max_linear_residual: st.max_linear_residual,
             loose_solves: st.loose_solves,
+            predicted_solves: st.predicted,
+            series_terms: st.series_terms,
             nodes: nodes.len(),
             method: if model.sparse {
-                "sparse LU (faer sp_lu, SymbolicLu reused) as a preconditioner, certified residuals"
+                "series guesses in w, sparse LU (faer, SymbolicLu reused) as preconditioner, certified residuals"
                     .into()
             } else {
-                "dense LU (faer partial_piv_lu) as a preconditioner, certified residuals".into()
+                "series guesses in w, dense LU (faer partial_piv_lu) as preconditioner, certified residuals"
+                    .into()
             },
         },
         phases_ms: Phases {

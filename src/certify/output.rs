@@ -108,6 +108,12 @@ pub struct SolverMeta {
     pub max_linear_residual: f64,
     /// solves accepted above the tight tolerance (but ≤ 1e-9)
     pub loose_solves: usize,
+    /// linear solves started from a series guess instead of F⁻¹b (module `solver`)
+    #[serde(default)]
+    pub predicted_solves: usize,
+    /// terms computed over all the series
+    #[serde(default)]
+    pub series_terms: usize,
     /// evaluation nodes (grid, refinement, kink and crossing brackets, origins)
     pub nodes: usize,
     /// "dense LU (faer partial_piv_lu)" or "sparse LU (faer, SymbolicLu reused)", each as a

@@ -301,16 +301,6 @@ impl<'a> Model<'a> {
             }
         }
     }
-
-    /// (P_π(τ) x)(s) for a policy π: the S×S kernel applied matrix-free.
-    pub fn apply_policy_kernel(&self, l: &Locus, pi: &[usize], x: &[f64], out: &mut [f64]) {
-        let w = l.wt.w;
-        for (s, o) in out.iter_mut().enumerate() {
-            let x0 = self.row(l.seg, s, pi[s]).dot(x);
-            let x1 = self.row(l.seg + 1, s, pi[s]).dot(x);
-            *o = x0 + w * (x1 - x0);
-        }
-    }
 }
 
 fn invalid(field: &str, message: String) -> CertifyError {

@@ -3,22 +3,28 @@
 //!
 //! Batches. Every entry point takes a batch of points on one segment (a single point is a batch
 //! of one). On segment k all points share the two knot kernels, P(τ) = P_k + w(τ)(P_{k+1} − P_k),
-//! so one pass over the kernels serves the whole batch: for a dense model the two S×SA knot
-//! kernels are copied once per segment into contiguous matrices and every product
-//! P(τ_j)X_j is a BLAS-3 product over all columns at once (faer `matmul`), where a point-by-point
-//! walk streams 2·S²·A values per point and per product. Sparse models apply their rows
-//! matrix-free, column by column.
+//! so one pass over the kernels serves the whole batch. A segment's two kernels are copied once
+//! into contiguous storage: dense S×SA matrices, whose products P(τ_j)X_j for all columns are
+//! BLAS-3 (faer `matmul`), or compressed rows for sparse models.
 //!
 //! Linear solves. Every system is A x = b with A = I − γP_π(τ), P_π stochastic, hence
 //! ‖A⁻¹‖∞ ≤ 1/(1−γ) and ‖x − x*‖∞ ≤ ‖b − Ax‖∞/(1−γ): a residual computed from the knot rows is a
-//! *certified* error bound, whatever produced x. So one factorisation F of A at a single
-//! (τ_c, π) — dense faer `partial_piv_lu`, or sparse faer LU with its `SymbolicLu` reused while
-//! the pattern repeats — preconditions the stationary iteration x ← x + F⁻¹(b − A x) for every
-//! column of a batch with that policy, all columns in lockstep (one multi-column product and one
-//! multi-column triangular solve per sweep). Columns that stall (contraction worse than ½ per
-//! sweep, or too many sweeps) get a new factorisation at their median τ, and so on; a column
-//! whose own factorisation does not reach the tolerance is accepted as loose or refused. Along a
-//! policy-constant run where P does not move, one factorisation serves the whole run exactly.
+//! *certified* error bound, whatever produced x. So how x is found only changes the work:
+//! - *Guess.* With π fixed, A(w) = A_c − (w − w_c)γD_π and r_π(w) = r_c + (w − w_c)Δr_π are
+//!   affine in the interpolation weight w, so V(w) is analytic on the segment and its Taylor
+//!   series around a factorisation at w_c costs one solve and one product per term
+//!   (`build_series`). V, V' = c1·dV/dw and V'' = c2·dV/dw + c1²·d²V/dw² at every point of the
+//!   segment are then polynomial evaluations: on the dense benchmark path the guess already meets
+//!   the tolerance, and no correction is needed.
+//! - *Correct.* One factorisation F of A at (τ_c, π) — dense faer `partial_piv_lu`, or sparse faer
+//!   LU with its `SymbolicLu` reused while the pattern repeats — preconditions the stationary
+//!   iteration x ← x + F⁻¹(b − A x) for every column of a batch, in lockstep (one multi-column
+//!   product and one multi-column triangular solve per sweep). The contraction per sweep grows
+//!   like κ·|w − w_c|; κ is measured as the sweeps run, and columns beyond the radius where it
+//!   reaches 0.1 (or that stall) get factorisations of their own, one per cluster of that width.
+//!   A column whose own factorisation does not reach the tolerance is accepted as loose (≤ 1e-9)
+//!   or refused.
+//!
 //! Each accepted solution has a residual ≤ 1e-13·(‖b‖∞ + ‖x‖∞), or is refused (or flagged, see
 //! `loose_solves`).
 //!
@@ -49,6 +55,12 @@ pub const TIE_TOL: f64 = 1e-12;
 const MAX_PI_ITERS: usize = 500;
 /// Sweeps a column may take with one factorisation before it is handed to a new one.
 const MAX_SWEEPS: usize = 20;
+/// Most terms of a policy's series in w.
+const SERIES_TERMS: usize = 40;
+/// A series stops when its last term is this small against the largest.
+const SERIES_TOL: f64 = 1e-16;
+/// Contraction per sweep a factorisation is trusted for (≤ 13 sweeps to 1e-13).
+const TARGET_CONTRACTION: f64 = 0.1;
 /// Policies whose S×S kernels are kept for the current segment (dense models).
 const POLICY_CACHE: usize = 4;
 /// Factorisations kept for the current segment.
@@ -97,6 +109,10 @@ pub struct SolveStats {
     pub max_residual: f64,
     pub max_linear_residual: f64,
     pub loose_solves: usize,
+    /// linear solves started from a series guess
+    pub predicted: usize,
+    /// terms computed over all series
+    pub series_terms: usize,
 }
 
 /// A factorisation of A = I − γP_π(τ_c).
@@ -122,18 +138,133 @@ struct CachedFactor {
     factor: Factor,
 }
 
-/// The two knot kernels of one segment of a dense model, S×SA, column s·A + a = P(·|s,a).
-struct SegmentKernels {
-    seg: usize,
-    k0: Mat<f64>,
-    k1: Mat<f64>,
+/// Which derivative of V(w) along the segment a linear solve is after (its starting guess).
+#[derive(Clone, Copy)]
+enum Want {
+    /// V
+    Value,
+    /// V' = c1·dV/dw
+    First,
+    /// V'' = c2·dV/dw + c1²·d²V/dw²
+    Second,
 }
 
-/// P_{k,π} and P_{k+1,π} of one policy, S×S, column s = P(·|s,π(s)) (that is, Pᵀ).
+/// V(w) = Σ a_i (w − w_c)^i for one policy on the current segment (`build_series`).
+struct Series {
+    pi: Vec<usize>,
+    wc: f64,
+    /// |w − w_c| up to which the truncation is negligible
+    reach: f64,
+    terms: Vec<Vec<f64>>,
+}
+
+impl Series {
+    /// The `order`-th derivative in w at w, if within reach.
+    fn eval(&self, w: f64, order: usize) -> Option<Vec<f64>> {
+        let d = w - self.wc;
+        if d.abs() > self.reach {
+            return None;
+        }
+        let n = self.terms[0].len();
+        let mut out = vec![0.0; n];
+        // Horner over i ≥ order of i!/(i−order)! · a_i · d^(i−order)
+        for i in (order..self.terms.len()).rev() {
+            let c = ((i - order + 1)..=i).map(|k| k as f64).product::<f64>();
+            for (o, a) in out.iter_mut().zip(&self.terms[i]) {
+                *o = *o * d + c * a;
+            }
+        }
+        Some(out)
+    }
+}
+
+/// The two knot kernels of one segment, stored for fast products.
+struct SegmentKernels {
+    seg: usize,
+    k0: Kernel,
+    k1: Kernel,
+}
+
+/// One knot's kernel: dense S×SA with column s·A + a = P(·|s,a), or SA compressed rows.
+enum Kernel {
+    Dense(Mat<f64>),
+    Sparse(Csr),
+}
+
+/// P_{k,π} and P_{k+1,π} of one policy on the current segment.
 struct PolicyKernels {
     pi: Vec<usize>,
-    p0: Mat<f64>,
-    p1: Mat<f64>,
+    rows: PolicyRows,
+}
+
+enum PolicyRows {
+    /// S×S, column s = P(·|s,π(s)) (that is, Pᵀ), for BLAS-3 products.
+    Dense { p0: Mat<f64>, p1: Mat<f64> },
+    /// Compressed rows in one allocation each: the input's rows are separate small vectors,
+    /// and gathering through them was 4× slower than the sparse LU solves themselves.
+    Sparse { c0: Csr, c1: Csr },
+}
+
+/// Compressed sparse rows.
+struct Csr {
+    ptr: Vec<usize>,
+    idx: Vec<usize>,
+    val: Vec<f64>,
+}
+
+impl Csr {
+    /// The rows `rows` of `self`, in that order.
+    fn select(&self, rows: impl Iterator<Item = usize>) -> Csr {
+        let mut c = Csr {
+            ptr: vec![0],
+            idx: Vec::new(),
+            val: Vec::new(),
+        };
+        for r in rows {
+            let span = self.ptr[r]..self.ptr[r + 1];
+            c.idx.extend_from_slice(&self.idx[span.clone()]);
+            c.val.extend_from_slice(&self.val[span]);
+            c.ptr.push(c.idx.len());
+        }
+        c
+    }
+
+    fn from_rows<'r>(rows: impl Iterator<Item = Row<'r>>) -> Csr {
+        let mut c = Csr {
+            ptr: vec![0],
+            idx: Vec::new(),
+            val: Vec::new(),
+        };
+        for row in rows {
+            match row {
+                Row::Sparse(e) => {
+                    for &(j, p) in e {
+                        c.idx.push(j);
+                        c.val.push(p);
+                    }
+                }
+                Row::Dense(p) => {
+                    for (j, &x) in p.iter().enumerate().filter(|(_, x)| **x != 0.0) {
+                        c.idx.push(j);
+                        c.val.push(x);
+                    }
+                }
+            }
+            c.ptr.push(c.idx.len());
+        }
+        c
+    }
+
+    fn apply(&self, x: &[f64], out: &mut [f64]) {
+        for (s, o) in out.iter_mut().enumerate() {
+            let r = self.ptr[s]..self.ptr[s + 1];
+            *o = self.idx[r.clone()]
+                .iter()
+                .zip(&self.val[r])
+                .map(|(&j, &p)| p * x[j])
+                .sum();
+        }
+    }
 }
 
 /// Policy iteration and IFT derivatives over one model.
@@ -144,6 +275,9 @@ pub struct Solver<'m, 'a> {
     kernels: Option<SegmentKernels>,
     policies: Vec<PolicyKernels>,
     factors: Vec<CachedFactor>,
+    series: Vec<Series>,
+    /// Largest contraction per unit of |w − w_c| seen on this segment (0: none yet).
+    kappa: f64,
     symbolic: Option<(Vec<usize>, Vec<usize>, SymbolicLu<usize>)>,
     pub stats: SolveStats,
 }
@@ -173,6 +307,18 @@ fn group_by_policy(cols: &[usize], pis: &[&[usize]]) -> Vec<Vec<usize>> {
     groups
 }
 
+/// `cols` (sorted by `w`) cut into runs no wider than 2·`radius`.
+fn clusters(cols: &[usize], w: impl Fn(usize) -> f64, radius: f64) -> Vec<Vec<usize>> {
+    let mut out: Vec<Vec<usize>> = Vec::new();
+    for &j in cols {
+        match out.last_mut() {
+            Some(run) if w(j) - w(run[0]) <= 2.0 * radius => run.push(j),
+            _ => out.push(vec![j]),
+        }
+    }
+    out
+}
+
 fn same_segment(loci: &[Locus]) -> usize {
     let seg = loci[0].seg;
     debug_assert!(
@@ -190,6 +336,8 @@ impl<'m, 'a> Solver<'m, 'a> {
             kernels: None,
             policies: Vec::new(),
             factors: Vec::new(),
+            series: Vec::new(),
+            kappa: 0.0,
             symbolic: None,
             stats: SolveStats::default(),
         }
@@ -251,7 +399,7 @@ impl<'m, 'a> Solver<'m, 'a> {
             let b = Mat::<f64>::from_fn(S, active.len(), |s, c| {
                 rewards[active[c]][s * A + act_pis[c][s]]
             });
-            let v = self.solve_grouped(&act_loci, &act_pis, &b)?;
+            let v = self.solve_grouped(&act_loci, &act_pis, &b, Want::Value)?;
             let (pv, dpv) = self.kernel_apply(&act_loci, &v);
             let mut still = Vec::new();
             for (c, &j) in active.iter().enumerate() {
@@ -367,13 +515,13 @@ impl<'m, 'a> Solver<'m, 'a> {
             let (c1, i) = (loci[j].wt.c1, s * A + pis[j][s]);
             c1 * dr[i] + g * c1 * sols[j].dpv[i]
         });
-        let v1 = self.solve_grouped(&loci, &pis, &b1)?;
+        let v1 = self.solve_grouped(&loci, &pis, &b1, Want::First)?;
         let (pv1, dpv1) = self.kernel_apply(&loci, &v1);
         let b2 = Mat::<f64>::from_fn(S, n, |s, j| {
             let (c1, c2, i) = (loci[j].wt.c1, loci[j].wt.c2, s * A + pis[j][s]);
             c2 * dr[i] + g * (c2 * sols[j].dpv[i] + 2.0 * c1 * dpv1[(i, j)])
         });
-        let v2 = self.solve_grouped(&loci, &pis, &b2)?;
+        let v2 = self.solve_grouped(&loci, &pis, &b2, Want::Second)?;
         let (pv2, _) = self.kernel_apply(&loci, &v2);
         Ok((0..n)
             .map(|j| {
@@ -408,17 +556,137 @@ impl<'m, 'a> Solver<'m, 'a> {
         loci: &[Locus],
         pis: &[&[usize]],
         b: &Mat<f64>,
+        want: Want,
     ) -> Result<Mat<f64>> {
         let all: Vec<usize> = (0..loci.len()).collect();
         let mut x = Mat::<f64>::zeros(b.nrows(), b.ncols());
         for group in group_by_policy(&all, pis) {
             let gl: Vec<Locus> = group.iter().map(|&j| loci[j]).collect();
-            let xg = self.linear_solve_many(pis[group[0]], &gl, &gather(b, &group))?;
+            let pi = pis[group[0]];
+            let guess = self.predict(pi, &gl, want)?;
+            let xg = self.linear_solve_guessed(pi, &gl, &gather(b, &group), &guess)?;
             for (c, &j) in group.iter().enumerate() {
                 x.col_as_slice_mut(j).copy_from_slice(xg.col_as_slice(c));
             }
         }
         Ok(x)
+    }
+
+    /// Starting guesses for the columns `loci` (one policy, one segment) from the policy's
+    /// series in w (module docs); `None` where the series does not reach. A series is built
+    /// for a batch of at least two points and then serves every later solve on the segment.
+    fn predict(
+        &mut self,
+        pi: &[usize],
+        loci: &[Locus],
+        want: Want,
+    ) -> Result<Vec<Option<Vec<f64>>>> {
+        self.load_segment(same_segment(loci));
+        let si = match self.series.iter().position(|s| s.pi == pi) {
+            Some(i) => i,
+            None if loci.len() >= 2 => self.build_series(pi, loci)?,
+            None => return Ok(Vec::new()),
+        };
+        let series = &self.series[si];
+        Ok(loci
+            .iter()
+            .map(|l| {
+                let (c1, c2) = (l.wt.c1, l.wt.c2);
+                match want {
+                    Want::Value => series.eval(l.wt.w, 0),
+                    Want::First => series
+                        .eval(l.wt.w, 1)
+                        .map(|d| d.iter().map(|x| c1 * x).collect()),
+                    Want::Second => {
+                        let d1 = series.eval(l.wt.w, 1)?;
+                        let d2 = series.eval(l.wt.w, 2)?;
+                        Some(
+                            d1.iter()
+                                .zip(&d2)
+                                .map(|(a, b)| c2 * a + c1 * c1 * b)
+                                .collect(),
+                        )
+                    }
+                }
+            })
+            .collect())
+    }
+
+    /// The series V(w) = Σ a_i (w − w_c)^i of the policy's values on this segment, around a
+    /// factorisation F at w_c near the batch's median: A(w) = A_c − (w − w_c)γD_π and
+    /// r_π(w) = r_c + (w − w_c)Δr_π give a_0 = F⁻¹r_c, a_1 = F⁻¹(Δr_π + γD_π a_0),
+    /// a_i = F⁻¹γD_π a_{i−1}. Terms are added until the last is negligible over the batch.
+    fn build_series(&mut self, pi: &[usize], loci: &[Locus]) -> Result<usize> {
+        let m = self.model;
+        let (S, A, g) = (m.n_states, m.n_actions, m.gamma);
+        let seg = same_segment(loci);
+        let mut ws: Vec<f64> = loci.iter().map(|l| l.wt.w).collect();
+        ws.sort_by(f64::total_cmp);
+        let median = ws[ws.len() / 2];
+        let fi = match self.nearest_factor(pi, median, self.radius()) {
+            Some(fi) => fi,
+            None => {
+                let l = loci
+                    .iter()
+                    .min_by(|a, b| (a.wt.w - median).abs().total_cmp(&(b.wt.w - median).abs()))
+                    .expect("a batch");
+                self.factorize(pi, l)?
+            }
+        };
+        let pk = self.policy_index(pi);
+        let wc = self.factors[fi].w;
+        let reach = ws.iter().map(|w| (w - wc).abs()).fold(0.0f64, f64::max);
+        let (r0, r1) = (&m.rewards[seg], &m.rewards[seg + 1]);
+        let dr: Vec<f64> = (0..S)
+            .map(|s| r1[s * A + pi[s]] - r0[s * A + pi[s]])
+            .collect();
+        let factor = &self.factors[fi].factor;
+        let solve = |v: Vec<f64>| {
+            let mut x = Mat::<f64>::from_fn(S, 1, |i, _| v[i]);
+            factor.solve_in_place(x.as_mut());
+            x.col_as_slice(0).to_vec()
+        };
+        let rc: Vec<f64> = (0..S).map(|s| r0[s * A + pi[s]] + wc * dr[s]).collect();
+        let mut terms = vec![solve(rc)];
+        let mut norms = vec![inf_norm(&terms[0])];
+        let mut scale = norms[0];
+        while terms.len() < SERIES_TERMS {
+            let i = terms.len();
+            let mut rhs = policy_difference(&self.policies[pk], &terms[i - 1]);
+            for (s, x) in rhs.iter_mut().enumerate() {
+                *x *= g;
+                if i == 1 {
+                    *x += dr[s];
+                }
+            }
+            let a = solve(rhs);
+            norms.push(inf_norm(&a));
+            terms.push(a);
+            scale = scale.max(norms[i] * reach.powi(i as i32));
+            let tail = norms[i] * reach.powi(i as i32 - 2) * (i * i) as f64;
+            if !tail.is_finite() || tail <= SERIES_TOL * scale {
+                break;
+            }
+        }
+        self.stats.series_terms += terms.len();
+        // how far the last term stays negligible even for the second derivative
+        let n = terms.len() - 1;
+        let last = norms[n] * (n * n) as f64;
+        let reach = if last > 0.0 && n > 2 {
+            reach.min((SERIES_TOL * scale / last).powf(1.0 / (n - 2) as f64))
+        } else {
+            reach
+        };
+        if self.series.len() >= POLICY_CACHE {
+            self.series.remove(0);
+        }
+        self.series.push(Series {
+            pi: pi.to_vec(),
+            wc,
+            reach,
+            terms,
+        });
+        Ok(self.series.len() - 1)
     }
 
     /// Column j of the answer solves (I − γP_π(τ_j)) x = b_j (one policy, one segment), each to
@@ -429,6 +697,18 @@ impl<'m, 'a> Solver<'m, 'a> {
         loci: &[Locus],
         b: &Mat<f64>,
     ) -> Result<Mat<f64>> {
+        self.linear_solve_guessed(pi, loci, b, &[])
+    }
+
+    /// [`Solver::linear_solve_many`] where `guess[j]`, when present, replaces F⁻¹b_j as the
+    /// starting point of column j (it changes the work, never the acceptance test).
+    fn linear_solve_guessed(
+        &mut self,
+        pi: &[usize],
+        loci: &[Locus],
+        b: &Mat<f64>,
+        guess: &[Option<Vec<f64>>],
+    ) -> Result<Mat<f64>> {
         let seg = same_segment(loci);
         self.load_segment(seg);
         let m = loci.len();
@@ -436,27 +716,41 @@ impl<'m, 'a> Solver<'m, 'a> {
         let bn: Vec<f64> = (0..m).map(|j| inf_norm(b.col_as_slice(j))).collect();
         let mut x = Mat::<f64>::zeros(b.nrows(), m);
         let mut pending: Vec<usize> = (0..m).filter(|&j| bn[j] > 0.0).collect();
-        let mut reuse = true;
+        let mut first_round = true;
         while !pending.is_empty() {
             pending.sort_by(|&i, &j| loci[i].wt.w.total_cmp(&loci[j].wt.w));
-            let centre = pending[pending.len() / 2];
-            let w = loci[centre].wt.w;
-            let cached = if reuse {
-                self.nearest_factor(pi, w)
+            let radius = self.radius();
+            let guess = if first_round { guess } else { &[] };
+            let mut stalled = Vec::new();
+            // first, the columns a cached factorisation of this policy is near enough to serve
+            let mut fresh_cols = Vec::new();
+            if first_round {
+                let mut served: Vec<(usize, Vec<usize>)> = Vec::new();
+                for &j in &pending {
+                    match self.nearest_factor(pi, loci[j].wt.w, radius) {
+                        Some(fi) => match served.iter_mut().find(|(f, _)| *f == fi) {
+                            Some((_, cols)) => cols.push(j),
+                            None => served.push((fi, vec![j])),
+                        },
+                        None => fresh_cols.push(j),
+                    }
+                }
+                for (fi, cols) in served {
+                    stalled.extend(self.iterate(fi, pi, loci, &cols, b, &bn, guess, &mut x)?);
+                }
             } else {
-                None
-            };
-            reuse = false;
-            let (fi, fresh) = match cached {
-                Some(fi) => (fi, false),
-                None => (self.factorize(pi, &loci[centre])?, true),
-            };
-            let stalled = self.iterate(fi, pi, loci, &pending, b, &bn, &mut x)?;
-            pending = Vec::with_capacity(stalled.len());
-            for (j, rel) in stalled {
-                if fresh && j == centre {
-                    // its own factorisation did not reach SOLVE_TOL: loose, or refused
-                    if rel.is_finite() && rel <= SOLVE_FAIL_TOL {
+                fresh_cols = std::mem::take(&mut pending);
+            }
+            first_round = false;
+            // the rest in clusters no wider than the radius, each with a factorisation at its
+            // median; that column's own factorisation must reach the tolerance
+            for cluster in clusters(&fresh_cols, |j| loci[j].wt.w, radius) {
+                let centre = cluster[cluster.len() / 2];
+                let fi = self.factorize(pi, &loci[centre])?;
+                for (j, rel) in self.iterate(fi, pi, loci, &cluster, b, &bn, guess, &mut x)? {
+                    if j != centre {
+                        stalled.push((j, rel));
+                    } else if rel.is_finite() && rel <= SOLVE_FAIL_TOL {
                         self.stats.loose_solves += 1;
                         self.stats.max_linear_residual = self.stats.max_linear_residual.max(rel);
                     } else {
@@ -467,20 +761,30 @@ impl<'m, 'a> Solver<'m, 'a> {
                             ),
                         });
                     }
-                } else {
-                    pending.push(j);
                 }
             }
+            pending = stalled.into_iter().map(|(j, _)| j).collect();
         }
         Ok(x)
     }
 
-    /// The cached factorisation of this policy nearest in w.
-    fn nearest_factor(&self, pi: &[usize], w: f64) -> Option<usize> {
+    /// How far in w a factorisation is trusted to precondition: where the contraction
+    /// κ·|w − w_c| observed on this segment reaches [`TARGET_CONTRACTION`] (unbounded until a
+    /// contraction has been observed).
+    fn radius(&self) -> f64 {
+        if self.kappa > 0.0 {
+            TARGET_CONTRACTION / self.kappa
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// The cached factorisation of this policy nearest in w, if within `radius`.
+    fn nearest_factor(&self, pi: &[usize], w: f64, radius: f64) -> Option<usize> {
         self.factors
             .iter()
             .enumerate()
-            .filter(|(_, f)| f.pi == pi)
+            .filter(|(_, f)| f.pi == pi && (f.w - w).abs() <= radius)
             .min_by(|(_, a), (_, b)| (a.w - w).abs().total_cmp(&(b.w - w).abs()))
             .map(|(i, _)| i)
     }
@@ -497,24 +801,40 @@ impl<'m, 'a> Solver<'m, 'a> {
         cols: &[usize],
         b: &Mat<f64>,
         bn: &[f64],
+        guess: &[Option<Vec<f64>>],
         x: &mut Mat<f64>,
     ) -> Result<Vec<(usize, f64)>> {
-        let pk = if self.model.sparse {
-            None
-        } else {
-            Some(self.policy_index(pi))
-        };
+        let pk = self.policy_index(pi);
         let factor = &self.factors[fi].factor;
+        let wf = self.factors[fi].w;
         let n = b.nrows();
         let mut act: Vec<usize> = cols.to_vec();
         let mut ba = gather(b, &act);
         let mut xa = ba.clone();
-        factor.solve_in_place(xa.as_mut());
+        let guessed = |j: usize| guess.get(j).and_then(|g| g.as_deref());
+        let plain: Vec<usize> = (0..act.len())
+            .filter(|&c| guessed(act[c]).is_none())
+            .collect();
+        if plain.len() == act.len() {
+            factor.solve_in_place(xa.as_mut());
+        } else {
+            let mut xp = gather(&xa, &plain);
+            factor.solve_in_place(xp.as_mut());
+            for (i, &c) in plain.iter().enumerate() {
+                xa.col_as_slice_mut(c).copy_from_slice(xp.col_as_slice(i));
+            }
+            for (c, &j) in act.iter().enumerate() {
+                if let Some(g) = guessed(j) {
+                    xa.col_as_slice_mut(c).copy_from_slice(g);
+                    self.stats.predicted += 1;
+                }
+            }
+        }
         let mut prev = vec![f64::INFINITY; act.len()];
         let mut stalled = Vec::new();
         for sweep in 0..=MAX_SWEEPS {
             let la: Vec<Locus> = act.iter().map(|&j| loci[j]).collect();
-            let y = policy_apply(self.model, pk.map(|i| &self.policies[i]), pi, &la, &xa);
+            let y = policy_apply(&self.policies[pk], &la, &xa);
             let mut r = Mat::<f64>::zeros(n, act.len());
             let mut keep = Vec::new();
             for c in 0..act.len() {
@@ -527,13 +847,21 @@ impl<'m, 'a> Solver<'m, 'a> {
                 let (rn, xn) = (inf_norm(rc), inf_norm(xc));
                 let j = act[c];
                 let rel = rn / (bn[j] + xn);
+                let ratio = rn / prev[c];
+                // the first correction shows the contraction best (later ones meet rounding)
+                let dw = (loci[j].wt.w - wf).abs();
+                if sweep == 1 && dw > 0.0 && ratio.is_finite() && rel > 1e-11 {
+                    self.kappa = self.kappa.max(ratio / dw);
+                }
+                // sweeps still needed at this rate
+                let needed = (SOLVE_TOL / rel).ln() / ratio.ln();
                 if rn.is_finite() && xn.is_finite() && rel <= SOLVE_TOL {
                     self.stats.max_linear_residual = self.stats.max_linear_residual.max(rel);
                     x.col_as_slice_mut(j).copy_from_slice(xc);
                 } else if !rn.is_finite()
                     || !xn.is_finite()
-                    || rn > 0.5 * prev[c]
-                    || sweep == MAX_SWEEPS
+                    || ratio > 0.5
+                    || sweep as f64 + needed > MAX_SWEEPS as f64
                 {
                     x.col_as_slice_mut(j).copy_from_slice(xc);
                     stalled.push((j, if rel.is_finite() { rel } else { f64::INFINITY }));
@@ -570,13 +898,14 @@ impl<'m, 'a> Solver<'m, 'a> {
         let n = loci.len();
         let mut pv = Mat::<f64>::zeros(SA, n);
         let mut dpv = Mat::<f64>::zeros(SA, n);
-        match &self.kernels {
-            Some(k) => {
+        let k = self.kernels.as_ref().expect("segment loaded");
+        match (&k.k0, &k.k1) {
+            (Kernel::Dense(k0), Kernel::Dense(k1)) => {
                 let par = faer::get_global_parallelism();
                 matmul(
                     pv.as_mut(),
                     Accum::Replace,
-                    k.k0.transpose(),
+                    k0.transpose(),
                     x.as_ref(),
                     1.0,
                     par,
@@ -584,30 +913,28 @@ impl<'m, 'a> Solver<'m, 'a> {
                 matmul(
                     dpv.as_mut(),
                     Accum::Replace,
-                    k.k1.transpose(),
+                    k1.transpose(),
                     x.as_ref(),
                     1.0,
                     par,
                 );
-                for (j, l) in loci.iter().enumerate() {
-                    let w = l.wt.w;
-                    let (p, d) = (pv.col_as_slice_mut(j), dpv.col_as_slice_mut(j));
-                    for i in 0..SA {
-                        // p holds P_k x and d holds P_{k+1} x
-                        let delta = d[i] - p[i];
-                        d[i] = delta;
-                        p[i] += w * delta;
-                    }
+            }
+            (Kernel::Sparse(k0), Kernel::Sparse(k1)) => {
+                for j in 0..n {
+                    k0.apply(x.col_as_slice(j), pv.col_as_slice_mut(j));
+                    k1.apply(x.col_as_slice(j), dpv.col_as_slice_mut(j));
                 }
             }
-            None => {
-                for (j, l) in loci.iter().enumerate() {
-                    let mut pj = vec![0.0; SA];
-                    let mut dj = vec![0.0; SA];
-                    m.apply_kernel(l, x.col_as_slice(j), Some(&mut pj), Some(&mut dj));
-                    pv.col_as_slice_mut(j).copy_from_slice(&pj);
-                    dpv.col_as_slice_mut(j).copy_from_slice(&dj);
-                }
+            _ => unreachable!("both knots share the model's layout"),
+        }
+        for (j, l) in loci.iter().enumerate() {
+            let w = l.wt.w;
+            let (p, d) = (pv.col_as_slice_mut(j), dpv.col_as_slice_mut(j));
+            for i in 0..SA {
+                // p holds P_k x and d holds P_{k+1} x
+                let delta = d[i] - p[i];
+                d[i] = delta;
+                p[i] += w * delta;
             }
         }
         (pv, dpv)
@@ -622,28 +949,31 @@ impl<'m, 'a> Solver<'m, 'a> {
         self.cache_seg = Some(seg);
         self.policies.clear();
         self.factors.clear();
-        if self.model.sparse {
-            return;
-        }
+        self.series.clear();
+        self.kappa = 0.0;
         let k0 = match self.kernels.take() {
             Some(k) if k.seg + 1 == seg => k.k1,
-            _ => self.knot_matrix(seg),
+            _ => self.knot_kernel(seg),
         };
-        let k1 = self.knot_matrix(seg + 1);
+        let k1 = self.knot_kernel(seg + 1);
         self.kernels = Some(SegmentKernels { seg, k0, k1 });
     }
 
-    fn knot_matrix(&self, k: usize) -> Mat<f64> {
-        let (S, A) = (self.model.n_states, self.model.n_actions);
+    fn knot_kernel(&self, k: usize) -> Kernel {
+        let m = self.model;
+        let (S, A) = (m.n_states, m.n_actions);
+        if m.sparse {
+            return Kernel::Sparse(Csr::from_rows((0..S * A).map(|i| m.row(k, i / A, i % A))));
+        }
         let mut out = Mat::<f64>::zeros(S, S * A);
         for s in 0..S {
             for a in 0..A {
-                if let Row::Dense(p) = self.model.row(k, s, a) {
+                if let Row::Dense(p) = m.row(k, s, a) {
                     out.col_as_slice_mut(s * A + a).copy_from_slice(p);
                 }
             }
         }
-        out
+        Kernel::Dense(out)
     }
 
     /// Index of this policy's kernels on the current segment (dense models).
@@ -654,21 +984,32 @@ impl<'m, 'a> Solver<'m, 'a> {
         if self.policies.len() >= POLICY_CACHE {
             self.policies.remove(0);
         }
-        let k = self.kernels.as_ref().expect("dense kernels loaded");
         let (S, A) = (self.model.n_states, self.model.n_actions);
-        let pick = |m: &Mat<f64>| {
-            let mut out = Mat::<f64>::zeros(S, S);
-            for s in 0..S {
-                out.col_as_slice_mut(s)
-                    .copy_from_slice(m.col_as_slice(s * A + pi[s]));
+        let k = self.kernels.as_ref().expect("segment loaded");
+        let rows = match (&k.k0, &k.k1) {
+            (Kernel::Dense(k0), Kernel::Dense(k1)) => {
+                let pick = |m: &Mat<f64>| {
+                    let mut out = Mat::<f64>::zeros(S, S);
+                    for s in 0..S {
+                        out.col_as_slice_mut(s)
+                            .copy_from_slice(m.col_as_slice(s * A + pi[s]));
+                    }
+                    out
+                };
+                PolicyRows::Dense {
+                    p0: pick(k0),
+                    p1: pick(k1),
+                }
             }
-            out
+            (Kernel::Sparse(k0), Kernel::Sparse(k1)) => PolicyRows::Sparse {
+                c0: k0.select((0..S).map(|s| s * A + pi[s])),
+                c1: k1.select((0..S).map(|s| s * A + pi[s])),
+            },
+            _ => unreachable!("both knots share the model's layout"),
         };
-        let (p0, p1) = (pick(&k.k0), pick(&k.k1));
         self.policies.push(PolicyKernels {
             pi: pi.to_vec(),
-            p0,
-            p1,
+            rows,
         });
         self.policies.len() - 1
     }
@@ -680,7 +1021,9 @@ impl<'m, 'a> Solver<'m, 'a> {
             self.factorize_sparse(pi, l)?
         } else {
             let i = self.policy_index(pi);
-            let (p0, p1) = (&self.policies[i].p0, &self.policies[i].p1);
+            let PolicyRows::Dense { p0, p1 } = &self.policies[i].rows else {
+                unreachable!("a dense model has dense policy kernels")
+            };
             let (g, w) = (self.model.gamma, l.wt.w);
             // column s of p0/p1 is row s of P_π, so this is Aᵀ
             let at = Mat::<f64>::from_fn(p0.nrows(), p0.ncols(), |i, j| {
@@ -750,24 +1093,18 @@ impl<'m, 'a> Solver<'m, 'a> {
 }
 
 /// Y_j = P_π(τ_j) X_j for every column: two BLAS-3 products with the policy kernels (dense), or
-/// matrix-free from the knot rows (sparse).
-fn policy_apply(
-    model: &Model,
-    kernels: Option<&PolicyKernels>,
-    pi: &[usize],
-    loci: &[Locus],
-    x: &Mat<f64>,
-) -> Mat<f64> {
+/// two compressed-row products per column (sparse).
+fn policy_apply(kernels: &PolicyKernels, loci: &[Locus], x: &Mat<f64>) -> Mat<f64> {
     let (n, m) = (x.nrows(), x.ncols());
     let mut y = Mat::<f64>::zeros(n, m);
-    match kernels {
-        Some(k) => {
+    let mut y1 = Mat::<f64>::zeros(n, m);
+    match &kernels.rows {
+        PolicyRows::Dense { p0, p1 } => {
             let par = faer::get_global_parallelism();
-            let mut y1 = Mat::<f64>::zeros(n, m);
             matmul(
                 y.as_mut(),
                 Accum::Replace,
-                k.p0.transpose(),
+                p0.transpose(),
                 x.as_ref(),
                 1.0,
                 par,
@@ -775,25 +1112,63 @@ fn policy_apply(
             matmul(
                 y1.as_mut(),
                 Accum::Replace,
-                k.p1.transpose(),
+                p1.transpose(),
                 x.as_ref(),
                 1.0,
                 par,
             );
-            for (j, l) in loci.iter().enumerate() {
-                let w = l.wt.w;
-                for (a, b) in y.col_as_slice_mut(j).iter_mut().zip(y1.col_as_slice(j)) {
-                    *a += w * (b - *a);
-                }
-            }
         }
-        None => {
-            for (j, l) in loci.iter().enumerate() {
-                model.apply_policy_kernel(l, pi, x.col_as_slice(j), y.col_as_slice_mut(j));
+        PolicyRows::Sparse { c0, c1 } => {
+            for j in 0..m {
+                c0.apply(x.col_as_slice(j), y.col_as_slice_mut(j));
+                c1.apply(x.col_as_slice(j), y1.col_as_slice_mut(j));
             }
         }
     }
+    for (j, l) in loci.iter().enumerate() {
+        let w = l.wt.w;
+        for (a, b) in y.col_as_slice_mut(j).iter_mut().zip(y1.col_as_slice(j)) {
+            *a += w * (b - *a);
+        }
+    }
     y
+}
+
+/// (P_{k+1,π} − P_{k,π}) x.
+fn policy_difference(kernels: &PolicyKernels, x: &[f64]) -> Vec<f64> {
+    let n = x.len();
+    let mut y0 = vec![0.0; n];
+    let mut y1 = vec![0.0; n];
+    match &kernels.rows {
+        PolicyRows::Dense { p0, p1 } => {
+            let xm = Mat::<f64>::from_fn(n, 1, |i, _| x[i]);
+            let par = faer::get_global_parallelism();
+            let mut y = Mat::<f64>::zeros(n, 1);
+            matmul(
+                y.as_mut(),
+                Accum::Replace,
+                p0.transpose(),
+                xm.as_ref(),
+                1.0,
+                par,
+            );
+            y0.copy_from_slice(y.col_as_slice(0));
+            matmul(
+                y.as_mut(),
+                Accum::Replace,
+                p1.transpose(),
+                xm.as_ref(),
+                1.0,
+                par,
+            );
+            y1.copy_from_slice(y.col_as_slice(0));
+        }
+        PolicyRows::Sparse { c0, c1 } => {
+            c0.apply(x, &mut y0);
+            c1.apply(x, &mut y1);
+        }
+    }
+    y1.iter().zip(&y0).map(|(a, b)| a - b).collect()
 }
 
 fn argmax_lowest(x: &[f64]) -> usize {
