@@ -9,7 +9,21 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use htsched::certify::testing::{random_dense_path, random_sparse_ring_path};
-use htsched::certify::{certify, NoProgress};
+use htsched::certify::{certify, ring_example, NoProgress, RingRegime};
+
+fn ring(c: &mut Criterion) {
+    let mut g = c.benchmark_group("certify");
+    g.measurement_time(Duration::from_secs(3)).sample_size(10);
+    for (name, regime) in [
+        ("ring_length_n20_k101", RingRegime::Length),
+        ("ring_curvature_n20_k101", RingRegime::Curvature),
+        ("ring_kink_n20_k101", RingRegime::Kink),
+    ] {
+        let p = ring_example(regime, 20, 101).expect("ring");
+        g.bench_function(name, |b| b.iter(|| certify(&p, &NoProgress).unwrap()));
+    }
+    g.finish();
+}
 
 fn dense(c: &mut Criterion) {
     let p = random_dense_path(1, 1000, 4, 11);
@@ -31,5 +45,5 @@ fn sparse(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, dense, sparse);
+criterion_group!(benches, ring, dense, sparse);
 criterion_main!(benches);

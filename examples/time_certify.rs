@@ -1,6 +1,7 @@
 //! Times one certificate of a benchmark path and prints its metadata and summary:
 //! `cargo run --release --example time_certify -- dense SEED S A KNOTS [refine]`
 //! `cargo run --release --example time_certify -- sparse SEED S NNZ KNOTS [refine]`
+//! faer uses every core unless `FAER_THREADS` says otherwise (1 is the server's default).
 
 use htsched::certify::testing::{random_dense_path, random_sparse_ring_path};
 use htsched::certify::{certify, NoProgress};
@@ -23,6 +24,15 @@ fn main() {
     };
     if let Some(r) = args.get(5) {
         path.options.refine = Some(r.parse().expect("refine"));
+    }
+    if let Some(n) = std::env::var("FAER_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        faer::set_global_parallelism(match n {
+            0 | 1 => faer::Par::Seq,
+            n => faer::Par::rayon(n),
+        });
     }
     let t = std::time::Instant::now();
     let c = certify(&path, &NoProgress).expect("certificate");

@@ -244,8 +244,8 @@ async fn wait_true_on_a_large_path_answers_202_without_waiting() {
     })
     .await;
     let slow: Value = post(&app, "", &slow_path()).await.json().await.unwrap();
-    // Estimated cost 20·8·256·(20³/12 + 20²·3 + 13000) ≈ 6.1e8 > 5e8.
-    let large = dense_path(20, 21, json!({"grid": 8, "refine": 256}));
+    // Estimated cost with P = 40·8·1024 points: P·20²·3 + 80000·P + 730·41·20²·3 ≈ 2.7e10 > 2e10.
+    let large = dense_path(20, 41, json!({"grid": 8, "refine": 1024}));
     let response = post(&app, "?wait=true", &large).await;
     assert_eq!(response.status(), StatusCode::ACCEPTED);
     assert!(response.headers().contains_key("location"));

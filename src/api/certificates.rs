@@ -32,8 +32,8 @@ use crate::metrics::Metrics;
 use crate::startup::AppState;
 
 /// Largest estimated cost that `?wait=true` waits for: ≈ 2 s of one core in a release build
-/// (one cost unit measured at ≈ 3.8 ns, see [`estimated_cost`]).
-pub const WAIT_COST_LIMIT: f64 = 5e8;
+/// (one cost unit measured at ≈ 0.1 ns, see [`estimated_cost`]).
+pub const WAIT_COST_LIMIT: f64 = 2e10;
 /// Longest a `?wait=true` request waits before answering 202 anyway.
 pub const WAIT_TIME_LIMIT: Duration = Duration::from_secs(20);
 /// The engine's default `grid` (SPEC §2.1) for the cost estimate when the input leaves it unset.
@@ -54,14 +54,15 @@ pub fn router() -> OpenApiRouter<AppState> {
 
 /// Rough work of a certificate, for deciding what `?wait=true` waits for (never to refuse):
 ///
-///   (K − 1) · grid · refine · (S³/12 + S²·A + 13 000)
+///   P·S²·A + 80 000·P + 730·K·S²·A,   P = (K − 1)·grid·refine evaluation points
 ///
-/// The first factor counts the re-solved points (the engine's solve count is within a few
-/// percent of it); per solve, a dense LU costs ~S³ (warm-started policy iteration mostly needs
-/// one), building P_π and the Bellman update ~S²·A, plus a fixed overhead. The weights are
-/// fitted to release-build timings of `examples/time_certify` (dense, A = 3): S = 20, 40, 80,
-/// 160 took 0.14, 0.30, 0.28, 0.99 s against 0.15, 0.22, 0.36, 1.05 s predicted at 3.8 ns a
-/// unit. Sparse kernels are cheaper than this.
+/// in units of ≈ 0.1 ns of one core. Per point the engine forms Q, Q' and Q'' (three passes over
+/// the S²·A kernel entries, batched over the segment) plus a fixed overhead; per knot it
+/// validates, copies and hashes the kernel, and factorises once per segment and policy. Fitted
+/// to `FAER_THREADS=1 examples/time_certify dense 1 S A K` (default refine 16): S = 20, 40, 80,
+/// 160, 500, 1000 (A = 3; K = 21, 21, 11, 6, 5, 3) took 0.019, 0.045, 0.036, 0.045, 0.31,
+/// 0.76 s against 0.023, 0.029, 0.028, 0.044, 0.32, 0.74 s predicted, and S = 1000, A = 4,
+/// K = 11 took 3.3 s against 3.8 s. Sparse kernels are cheaper than this.
 pub fn estimated_cost(input: &PathInput) -> f64 {
     let knots = match &input.path {
         PathSpec::Knots { knots, .. } | PathSpec::Samples { knots } => knots.len(),
@@ -72,10 +73,9 @@ pub fn estimated_cost(input: &PathInput) -> f64 {
         .refine
         .unwrap_or_else(|| engine::options::default_refine(input.n_states).0)
         .max(1) as f64;
-    let s = input.n_states as f64;
-    let a = input.n_actions as f64;
-    let solves = knots.saturating_sub(1).max(1) as f64 * grid * refine;
-    solves * (s * s * s / 12.0 + s * s * a + 13_000.0)
+    let entries = (input.n_states * input.n_states * input.n_actions) as f64;
+    let points = knots.saturating_sub(1).max(1) as f64 * grid * refine;
+    points * entries + 80_000.0 * points + 730.0 * knots as f64 * entries
 }
 
 /// Metrics of SPEC §1.7 fed by the pool.
@@ -405,7 +405,7 @@ fn accepted(job: &JobSnapshot, note: Option<String>) -> Response {
 /// Queue a certificate for a path of tabular MDPs.
 ///
 /// The body is validated before anything is queued. With `wait=true` and a small path (estimated
-/// cost ≤ 5e8, about 2 s; see the docs) the answer is 200 with the certificate once it is done.
+/// cost ≤ 2e10, about 2 s; see the docs) the answer is 200 with the certificate once it is done.
 #[utoipa::path(
     post,
     path = "/v1/certificates",
@@ -801,7 +801,7 @@ mod tests {
     }
 
     #[test]
-    fn the_cost_estimate_grows_with_knots_grid_and_the_cube_of_states() {
+    fn the_cost_estimate_grows_with_points_and_kernel_entries() {
         let input = |k: usize, s: usize, grid: Option<usize>| -> PathInput {
             let knot = serde_json::json!({
                 "tau": 0.0,
@@ -815,16 +815,30 @@ mod tests {
             }))
             .unwrap()
         };
-        // (K−1)·8·16·(S³/12 + S²A + 13000) with the defaults: 128·(8/12 + 8 + 13000) for
-        // K = 2, S = A = 2.
+        // P·S²A + 80000·P + 730·K·S²A with P = (K−1)·grid·16 (the default refine)
+        let cost = |k: f64, s: f64, grid: f64| {
+            let (p, e) = ((k - 1.0) * grid * 16.0, s * s * 2.0);
+            p * e + 8e4 * p + 730.0 * k * e
+        };
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b;
-        let base = estimated_cost(&input(2, 2, None));
-        assert!(close(base, 128.0 * (8.0 / 12.0 + 8.0 + 13e3)));
-        assert!(close(estimated_cost(&input(3, 2, None)), 2.0 * base));
-        assert!(close(estimated_cost(&input(2, 2, Some(4))), 0.5 * base));
+        assert!(close(
+            estimated_cost(&input(2, 2, None)),
+            cost(2.0, 2.0, 8.0)
+        ));
+        assert!(close(
+            estimated_cost(&input(3, 2, None)),
+            cost(3.0, 2.0, 8.0)
+        ));
+        assert!(close(
+            estimated_cost(&input(2, 2, Some(4))),
+            cost(2.0, 2.0, 4.0)
+        ));
         assert!(close(
             estimated_cost(&input(2, 24, None)),
-            128.0 * (24f64.powi(3) / 12.0 + 24.0 * 24.0 * 2.0 + 13e3)
+            cost(2.0, 24.0, 8.0)
         ));
+        // the dense benchmark (S = 1000, A = 4, 11 knots) is not small: ≈ 4 s
+        let big = (10.0 * 8.0 * 16.0) * 4e6 + 8e4 * 1280.0 + 730.0 * 11.0 * 4e6;
+        assert!(big > WAIT_COST_LIMIT);
     }
 }

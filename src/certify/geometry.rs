@@ -92,8 +92,6 @@ pub struct Kink {
 pub struct Walk {
     pub nodes: Vec<Node>,
     pub kinks: Vec<Kink>,
-    pub segments: Vec<SegmentData>,
-    pub jumps: Vec<KnotJump>,
     /// Q* at each knot (flattened), for the true drift of segments and prefixes.
     pub knot_q: Vec<Vec<f64>>,
     /// Q* at each coarse point when `include_q`.
@@ -101,8 +99,7 @@ pub struct Walk {
     /// sup over solved nodes of max(Lip_d(V*), ½ osc(V*)).
     pub lipschitz_estimate: f64,
     pub origin_gap: Vec<f64>,
-    /// Milliseconds spent on the segment norms and the nodes.
-    pub segment_norms_ms: f64,
+    /// Milliseconds spent on the nodes.
     pub nodes_ms: f64,
 }
 
@@ -430,9 +427,6 @@ pub fn walk(
 ) -> Result<Walk> {
     let model = solver.model();
     let clock = Instant::now();
-    let (segments, jumps) = segment_data(model, dual);
-    let segment_norms_ms = ms_since(clock);
-    let clock = Instant::now();
     let planned = plan(model, opts);
     let mut w = Walker {
         solver,
@@ -505,12 +499,9 @@ pub fn walk(
         lipschitz_estimate: w.lip,
         nodes: w.nodes,
         kinks: w.kinks,
-        segments,
-        jumps,
         knot_q,
         coarse_q,
         origin_gap,
-        segment_norms_ms,
         nodes_ms: ms_since(clock),
     })
 }

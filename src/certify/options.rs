@@ -24,13 +24,14 @@ pub struct Options {
     pub cone_tolerance: f64,
 }
 
-/// Default `refine` by problem size: 16 sub-cells per cell while S ≤ 500, fewer above so that a
-/// large certificate stays within minutes; the certificate records which rule applied.
+/// Default `refine` by problem size: 16 sub-cells per cell (SPEC §2.1) while S ≤ 1000, fewer
+/// above so that a large certificate stays within minutes; the certificate records which rule
+/// applied. At S = 1000, A = 4, 11 knots, refine 16 costs 2.5 s against 1.4 s at refine 1.
 pub fn default_refine(n_states: usize) -> (usize, &'static str) {
-    if n_states <= 500 {
-        (16, "default (S ≤ 500)")
+    if n_states <= 1000 {
+        (16, "default (S ≤ 1000)")
     } else if n_states <= 5000 {
-        (4, "default lowered for 500 < S ≤ 5000")
+        (4, "default lowered for 1000 < S ≤ 5000")
     } else {
         (2, "default lowered for S > 5000")
     }
