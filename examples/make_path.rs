@@ -2,6 +2,7 @@
 //! reference script solves exactly the same MDPs:
 //! `cargo run --release --example make_path -- dense SEED S A KNOTS > p.json`
 //! `cargo run --release --example make_path -- sparse SEED S NNZ KNOTS > p.json`
+//! An optional sixth argument sets `options.refine`.
 
 use htsched::certify::testing::{random_dense_path, random_sparse_ring_path};
 
@@ -12,7 +13,7 @@ fn main() {
             .and_then(|s| s.parse().ok())
             .unwrap_or_else(|| panic!("usage: make_path dense|sparse SEED S A|NNZ KNOTS"))
     };
-    let path = match args.first().map(String::as_str) {
+    let mut path = match args.first().map(String::as_str) {
         Some("dense") => {
             random_dense_path(num(1), num(2) as usize, num(3) as usize, num(4) as usize)
         }
@@ -21,5 +22,8 @@ fn main() {
         }
         _ => panic!("usage: make_path dense|sparse SEED S A|NNZ KNOTS"),
     };
+    if let Some(r) = args.get(5) {
+        path.options.refine = Some(r.parse().expect("refine must be a positive integer"));
+    }
     serde_json::to_writer(std::io::stdout().lock(), &path).expect("write JSON");
 }

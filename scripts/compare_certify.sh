@@ -1,7 +1,17 @@
 #!/usr/bin/env bash
-# Time `htsched certify` against the numpy/scipy reference on the two solver workloads:
-# dense S=1000, A=4, 11 knots and sparse S=20000 (ring-structured rows), and print the ratios.
+# Time `htsched certify` against the numpy/scipy reference, side by side in one invocation, on
+# the solver workloads of issue 2 and print the ratios:
+#   dense    S=1000, A=4, 11 knots, default refine (16), and the same path at refine 1 (the
+#            81 grid points the reference solves, plus the interior knots' one-sided twins);
+#   sparse   S=20,000, 10 non-zeros per row (ring-structured), 5 knots;
+#   kinky    S=20,000, 8 non-zeros per row, 11 knots: 30 kinks, so ~3,600 solves (bisection and
+#            Φ windows) where the reference does 81.
 # Usage: scripts/compare_certify.sh [WORKDIR]   (needs `pip install -r scripts/requirements.txt`)
+#
+# For each path: htsched's wall time end to end (reading and parsing the JSON included) and the
+# engine's own meta.wall_ms; the reference's JSON load and its per-point compute. Three ratios:
+# reference total / htsched total, reference compute / engine, and the most conservative,
+# reference compute / htsched total.
 #
 # OPENBLAS_CORETYPE / OPENBLAS_L2_SIZE are set on the development machine and slow numpy; they
 # are unset here, for the reference run only, and the BLAS kernel that runs is recorded
@@ -11,35 +21,49 @@ cd "$(dirname "$0")/.."
 work="${1:-$(mktemp -d)}"
 mkdir -p "$work"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}"
-SPARSE_NNZ="${SPARSE_NNZ:-8}"
 
 cargo build --release --quiet --bin htsched --example make_path
 bin="$CARGO_TARGET_DIR/release/htsched"
 make_path="$CARGO_TARGET_DIR/release/examples/make_path"
 
 "$make_path" dense 1 1000 4 11 > "$work/dense.json"
-"$make_path" sparse 1 20000 "$SPARSE_NNZ" 11 > "$work/sparse.json"
+"$make_path" dense 1 1000 4 11 1 > "$work/dense-r1.json"
+"$make_path" sparse 1 20000 10 5 > "$work/sparse.json"
+"$make_path" sparse 1 20000 8 11 > "$work/kinky.json"
 
 now() { python3 -c 'import time; print(time.perf_counter())'; }
-elapsed() { python3 -c "print(f'{$2 - $1:.3f}')"; }
 
-for case in dense sparse; do
-  t0=$(now)
-  "$bin" certify "$work/$case.json" --out "$work/$case.cert.json"
-  t1=$(now)
-  rust_s=$(elapsed "$t0" "$t1")
+reference() {
   env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE \
-    python3 scripts/certify_reference.py "$work/$case.json" --out "$work/$case.ref.json"
-  read -r ref_load ref_compute blas < <(python3 - "$work/$case.ref.json" <<'PY'
+    python3 scripts/certify_reference.py "$work/$1.json" --out "$work/$1.ref.json"
+}
+
+compare() { # case, reference case
+  local t0 t1
+  t0=$(now)
+  "$bin" certify "$work/$1.json" --out "$work/$1.cert.json"
+  t1=$(now)
+  python3 - "$1" "$work/$1.cert.json" "$work/$2.ref.json" "$t0" "$t1" <<'PY'
 import json, sys
-d = json.load(open(sys.argv[1]))
-b = d["blas"]
-kern = ",".join(f"{x.get('internal_api')}:{x.get('architecture')}x{x.get('num_threads')}" for x in b) if isinstance(b, list) else b
-print(f"{d['load_seconds']:.3f} {d['compute_seconds']:.3f} {kern}")
+case, cert, ref, t0, t1 = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4]), float(sys.argv[5])
+c, r = json.load(open(cert)), json.load(open(ref))
+total, engine = t1 - t0, c["meta"]["wall_ms"] / 1e3
+load, compute = r["load_seconds"], r["compute_seconds"]
+b = r["blas"]
+blas = ",".join(f"{x.get('internal_api')}:{x.get('architecture')}x{x.get('num_threads')}" for x in b) if isinstance(b, list) else b
+print(f"{case}: htsched {total:.2f} s end to end, engine {engine:.2f} s "
+      f"({c['meta']['solver']['solves']} solves, refine {c['meta']['refine']}, {c['summary']['n_kinks']} kinks) | "
+      f"reference {load:.2f} s load + {compute:.2f} s for {len(r['points'])} points [BLAS {blas}] | "
+      f"ratios: total {(load + compute) / total:.2f}, compute/engine {compute / engine:.2f}, "
+      f"compute/total {compute / total:.2f}")
 PY
-)
-  ratio=$(python3 -c "print(f'{($ref_load + $ref_compute) / $rust_s:.2f}')")
-  ratio_c=$(python3 -c "print(f'{$ref_compute / $rust_s:.2f}')")
-  echo "$case: htsched certify ${rust_s}s (whole certificate, incl. parsing) | reference load ${ref_load}s + per-point solves ${ref_compute}s [BLAS $blas] | ratio reference/htsched: ${ratio} total, ${ratio_c} compute-only"
-done
+}
+
+reference dense
+compare dense dense
+compare dense-r1 dense
+reference sparse
+compare sparse sparse
+reference kinky
+compare kinky kinky
 echo "files in $work"

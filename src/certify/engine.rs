@@ -520,6 +520,8 @@ impl Job<'_, '_> {
             grid: opts.grid,
             refine: opts.refine,
             refine_source: opts.refine_source.clone(),
+            xi: Some(opts.xi),
+            delta: Some(opts.delta),
             tolerances: Tolerances {
                 linear_solve: SOLVE_TOL,
                 tie: TIE_TOL,

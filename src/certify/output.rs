@@ -55,6 +55,12 @@ pub struct Meta {
     /// Why `refine` has this value (`"option"` or the default rule for this S).
     #[serde(default)]
     pub refine_source: String,
+    /// The regular margin ξ and the gap floor δ of Φ the certificate used (`options` or the
+    /// defaults).
+    #[serde(default)]
+    pub xi: Option<f64>,
+    #[serde(default)]
+    pub delta: Option<f64>,
     #[serde(default)]
     pub tolerances: Tolerances,
     #[serde(default)]

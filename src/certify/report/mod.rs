@@ -405,9 +405,10 @@ fn regular_bands(figure: &mut Figure, cert: &Certificate, opacity: f64) {
     }
 }
 
-/// ξ as given, or inferred as the smallest gap among the regular points (ξ is at most that).
+/// ξ as given, or as the certificate records it, or else (a certificate from before ξ was
+/// recorded) inferred as the smallest gap among the regular points (ξ is at most that).
 fn xi_for(cert: &Certificate, options: &ReportOptions) -> Option<(f64, bool)> {
-    if let Some(xi) = options.xi.filter(|x| x.is_finite()) {
+    if let Some(xi) = options.xi.or(cert.meta.xi).filter(|x| x.is_finite()) {
         return Some((xi, false));
     }
     cert.points
@@ -1062,6 +1063,11 @@ mod tests {
         let inferred = render(&cert);
         // The smallest regular gap of the fixture is at τ = 0.625: 0.5·0.025.
         assert!(inferred.contains("ξ ≤ 0.0125 (inferred)"));
+        // a certificate that records ξ needs no options
+        let mut recorded = cert.clone();
+        recorded.meta.xi = Some(fixture::XI);
+        let html = render(&recorded);
+        assert!(html.contains("ξ = 0.01") && !html.contains("(inferred)"));
     }
 
     #[test]
