@@ -117,6 +117,7 @@ impl From<CertifyError> for ApiError {
                 ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "unsupported", message)
             }
             CertifyError::Numerical { .. } => ApiError::internal(message),
+            CertifyError::Cancelled => ApiError::new(StatusCode::CONFLICT, "cancelled", message),
         }
     }
 }

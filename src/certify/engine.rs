@@ -217,7 +217,7 @@ impl Job<'_, '_> {
         let w = walk(&mut solver, dual, opts, progress, (0.02, 0.85))?;
         let mut kinks: Vec<Kink> = w.kinks;
         let clock = Instant::now();
-        kink_penalties(&mut solver, &mut kinks, opts, PHI_SUBINTERVALS)?;
+        kink_penalties(&mut solver, &mut kinks, opts, PHI_SUBINTERVALS, progress)?;
         let phi_ms = ms_since(clock);
         let side = side();
         let clock = Instant::now();

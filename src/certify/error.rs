@@ -14,4 +14,7 @@ pub enum CertifyError {
     /// A solve failed (singular system, residual above tolerance) (500).
     #[error("numerical failure: {message}")]
     Numerical { message: String },
+    /// The caller asked to stop ([`super::Progress::cancelled`]): a deleted job, or shutdown.
+    #[error("cancelled before it finished")]
+    Cancelled,
 }

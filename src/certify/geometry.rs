@@ -26,7 +26,10 @@ use super::input::Interpolation;
 use super::options::Options;
 use super::path::{Locus, Model};
 use super::solver::{Derivatives, Solution, Solver};
-use super::Progress;
+use super::{checkpoint, Progress};
+
+/// Most memory the walk keeps for the nodes' Q* (see `walk`).
+pub const NODE_Q_BUDGET: usize = 256 << 20;
 
 /// Bisection tolerance on τ for kinks and ξ-crossings.
 pub const BISECT_TOL: f64 = 1e-9;
@@ -306,9 +309,12 @@ fn plan(model: &Model, opts: &Options) -> Vec<Planned> {
 
 struct Walker<'s, 'm, 'a> {
     solver: &'s mut Solver<'m, 'a>,
+    progress: &'s dyn Progress,
     dual: &'s DualNorm,
     opts: &'s Options,
-    /// Q* of every node, in node order, until the deviations from the origins are taken.
+    /// Q* at the tube origins when solved before the walk (large walks); otherwise `None`
+    /// and every node's Q* is kept in `node_q` until the walk has reached all the origins.
+    origin_q: Option<Vec<Vec<f64>>>,
     node_q: Vec<Vec<f64>>,
     nodes: Vec<Node>,
     kinks: Vec<Kink>,
@@ -323,7 +329,13 @@ impl Walker<'_, '_, '_> {
     /// Records a solved, differentiated point as a node.
     fn record(&mut self, sol: &Solution, d: &Derivatives, kind: NodeKind, coarse: Option<usize>) {
         self.lip = self.lip.max(self.lipschitz_of(&sol.v));
-        self.node_q.push(sol.q.clone());
+        let dev = match &self.origin_q {
+            Some(origins) => origins.iter().map(|o| inf_dist(o, &sol.q)).collect(),
+            None => {
+                self.node_q.push(sol.q.clone());
+                Vec::new()
+            }
+        };
         self.nodes.push(Node {
             tau: sol.locus.tau,
             seg: sol.locus.seg,
@@ -335,11 +347,13 @@ impl Walker<'_, '_, '_> {
             v1_inf: d.v1_inf,
             kind,
             coarse,
-            dev: Vec::new(),
+            dev,
         });
     }
 
+    /// One bisection step's solve (a cancellation checkpoint).
     fn solve_at(&mut self, tau: f64, seg: usize, warm: &[usize]) -> Result<Solution> {
+        checkpoint(self.progress)?;
         let l = self.solver.model().locus_on(tau, seg);
         self.solver.solve(&l, Some(warm))
     }
@@ -425,14 +439,38 @@ pub fn walk(
     progress: &dyn Progress,
     progress_span: (f64, f64),
 ) -> Result<Walk> {
+    walk_within(solver, dual, opts, progress, progress_span, NODE_Q_BUDGET)
+}
+
+/// [`walk`] keeping at most `budget` bytes of node Q*.
+fn walk_within(
+    solver: &mut Solver,
+    dual: &DualNorm,
+    opts: &Options,
+    progress: &dyn Progress,
+    progress_span: (f64, f64),
+    budget: usize,
+) -> Result<Walk> {
     let model = solver.model();
     let clock = Instant::now();
     let planned = plan(model, opts);
+    // Every origin is a node (`plan`), so its Q* can come from the walk, at the price of keeping
+    // every node's Q* until the end; past NODE_Q_BUDGET the origins are solved first instead.
+    let (mut origin_q, mut origin_gap) = (None, Vec::new());
+    let kept = planned.len() * model.n_states * model.n_actions * std::mem::size_of::<f64>();
+    if kept > budget {
+        let loci: Vec<Locus> = opts.tube_origins.iter().map(|&t| model.locus(t)).collect();
+        let sols = solve_points(solver, &loci)?;
+        origin_gap = sols.iter().map(|s| s.gap).collect();
+        origin_q = Some(sols.into_iter().map(|s| s.q).collect());
+    }
     let mut w = Walker {
         solver,
+        progress,
         dual,
         opts,
-        node_q: Vec::with_capacity(planned.len()),
+        origin_q,
+        node_q: Vec::new(),
         nodes: Vec::with_capacity(planned.len()),
         kinks: Vec::new(),
         lip: 0.0,
@@ -444,6 +482,7 @@ pub fn walk(
     let total = planned.len().max(1);
     // one segment at a time: its planned points are solved and differentiated as one batch
     for batch in planned.chunk_by(|a, b| a.seg == b.seg) {
+        checkpoint(progress)?;
         let loci: Vec<Locus> = batch.iter().map(|p| model.locus_on(p.tau, p.seg)).collect();
         let sols = w.solver.solve_many(&loci, warm.as_deref())?;
         // the planned points in order, each preceded by the event brackets since the last one
@@ -480,20 +519,21 @@ pub fn walk(
         let f = w.nodes.len().min(total) as f64 / total as f64;
         progress.report(progress_span.0 + f * (progress_span.1 - progress_span.0));
     }
-    // every origin is a node (`plan`): its Q* anchors the deviations of all nodes
-    let mut origin_gap = Vec::with_capacity(opts.tube_origins.len());
-    let mut origin_q: Vec<&[f64]> = Vec::with_capacity(opts.tube_origins.len());
-    for &t in &opts.tube_origins {
-        let i = w
-            .nodes
-            .iter()
-            .position(|n| n.tau == t)
-            .expect("every tube origin is planned as a node");
-        origin_gap.push(w.nodes[i].gap);
-        origin_q.push(&w.node_q[i]);
-    }
-    for (node, q) in w.nodes.iter_mut().zip(&w.node_q) {
-        node.dev = origin_q.iter().map(|o| inf_dist(o, q)).collect();
+    if w.origin_q.is_none() {
+        // the origins' Q* anchors the deviations of all nodes
+        let mut origin_q: Vec<&[f64]> = Vec::with_capacity(opts.tube_origins.len());
+        for &t in &opts.tube_origins {
+            let i = w
+                .nodes
+                .iter()
+                .position(|n| n.tau == t)
+                .expect("every tube origin is planned as a node");
+            origin_gap.push(w.nodes[i].gap);
+            origin_q.push(&w.node_q[i]);
+        }
+        for (node, q) in w.nodes.iter_mut().zip(&w.node_q) {
+            node.dev = origin_q.iter().map(|o| inf_dist(o, q)).collect();
+        }
     }
     Ok(Walk {
         lipschitz_estimate: w.lip,
@@ -530,6 +570,7 @@ pub fn kink_penalties(
     kinks: &mut [Kink],
     opts: &Options,
     n_sub: usize,
+    progress: &dyn Progress,
 ) -> Result<()> {
     let model = solver.model();
     let n_sub = n_sub.max(64) + n_sub % 2;
@@ -549,6 +590,7 @@ pub fn kink_penalties(
             kinks[i].phi = 0.0;
             continue;
         }
+        checkpoint(progress)?;
         let h = 2.0 * eps / n_sub as f64;
         let loci: Vec<Locus> = (0..=n_sub)
             .map(|j| {
@@ -570,4 +612,39 @@ pub fn kink_penalties(
         kinks[i].phi = sum;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::certify::{options, ring_example, NoProgress, RingRegime};
+
+    #[test]
+    fn origins_solved_first_or_taken_from_the_walk_give_the_same_deviations() {
+        let input = ring_example(RingRegime::Kink, 12, 11).unwrap();
+        let model = Model::new(&input).unwrap();
+        let opts = options::resolve(&input, &model).unwrap();
+        let dual = DualNorm::new(&input.metric, model.n_states).unwrap();
+        let run = |budget| {
+            let mut solver = Solver::new(&model);
+            walk_within(&mut solver, &dual, &opts, &NoProgress, (0.0, 1.0), budget).unwrap()
+        };
+        let (kept, first) = (run(usize::MAX), run(0));
+        assert_eq!(kept.nodes.len(), first.nodes.len());
+        assert!(!kept.origin_gap.is_empty());
+        for (a, b) in kept.origin_gap.iter().zip(&first.origin_gap) {
+            assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "gap {a} vs {b}");
+        }
+        for (a, b) in kept.nodes.iter().zip(&first.nodes) {
+            assert_eq!(a.tau, b.tau);
+            assert_eq!(a.dev.len(), opts.tube_origins.len());
+            for (x, y) in a.dev.iter().zip(&b.dev) {
+                assert!(
+                    (x - y).abs() <= 1e-11 * (1.0 + y.abs()),
+                    "τ={}: {x} vs {y}",
+                    a.tau
+                );
+            }
+        }
+    }
 }

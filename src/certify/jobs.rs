@@ -16,7 +16,7 @@
 
 use std::collections::{HashMap, VecDeque};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
@@ -105,6 +105,11 @@ impl From<CertifyError> for JobFailure {
             },
             CertifyError::Numerical { .. } => JobFailure {
                 code: "numerical",
+                message,
+                field: None,
+            },
+            CertifyError::Cancelled => JobFailure {
+                code: "cancelled",
                 message,
                 field: None,
             },
@@ -215,30 +220,45 @@ impl Job {
     }
 }
 
-/// Progress as the bits of an `f64` in [0, 1]. For non-negative floats the bit patterns order
-/// like the numbers, so `fetch_max` on the bits keeps progress monotone without a lock.
-struct AtomicProgress(AtomicU64);
+/// Progress as the bits of an `f64` in [0, 1], and the job's stop flag. For non-negative floats
+/// the bit patterns order like the numbers, so `fetch_max` on the bits keeps progress monotone
+/// without a lock.
+struct AtomicProgress {
+    bits: AtomicU64,
+    cancel: AtomicBool,
+}
 
 impl AtomicProgress {
     fn new() -> Self {
-        AtomicProgress(AtomicU64::new(0f64.to_bits()))
+        AtomicProgress {
+            bits: AtomicU64::new(0f64.to_bits()),
+            cancel: AtomicBool::new(false),
+        }
     }
 
     fn get(&self) -> f64 {
-        f64::from_bits(self.0.load(Ordering::Relaxed))
+        f64::from_bits(self.bits.load(Ordering::Relaxed))
     }
 
     fn raise_to(&self, fraction: f64) {
         if fraction.is_finite() {
             let fraction = fraction.clamp(0.0, 1.0);
-            self.0.fetch_max(fraction.to_bits(), Ordering::Relaxed);
+            self.bits.fetch_max(fraction.to_bits(), Ordering::Relaxed);
         }
+    }
+
+    fn cancel(&self) {
+        self.cancel.store(true, Ordering::Relaxed);
     }
 }
 
 impl Progress for AtomicProgress {
     fn report(&self, fraction: f64) {
         self.raise_to(fraction);
+    }
+
+    fn cancelled(&self) -> bool {
+        self.cancel.load(Ordering::Relaxed)
     }
 }
 
@@ -351,8 +371,9 @@ impl JobQueue {
         state.jobs.get(id).map(|job| job.snapshot(id))
     }
 
-    /// Forget a job. A queued one never runs; a running one finishes on its worker and its
-    /// result is discarded. Returns false if the job was unknown.
+    /// Forget a job. A queued one never runs; a running one is asked to stop, and its worker
+    /// frees at the engine's next checkpoint (a fraction of a second on the benchmark paths).
+    /// Returns false if the job was unknown.
     pub fn delete(&self, id: &str) -> bool {
         let (removed, in_flight) = {
             let mut state = self.lock();
@@ -362,8 +383,8 @@ impl JobQueue {
             match job.status {
                 JobStatus::Queued => state.queue.retain(|queued| queued != id),
                 JobStatus::Done | JobStatus::Failed => state.finished.retain(|done| done != id),
-                // The worker finds the job gone when it finishes.
-                JobStatus::Running => {}
+                // The worker stops at the next checkpoint and finds the job gone.
+                JobStatus::Running => job.progress.cancel(),
             }
             (job, state.in_flight())
         };
@@ -439,9 +460,15 @@ impl Drop for JobQueue {
     fn drop(&mut self) {
         let mut state = self.lock();
         state.shutdown = true;
-        // Queued jobs will never run; dropping them closes their waiters' channels.
+        // Queued jobs will never run; dropping them closes their waiters' channels. Running
+        // ones are asked to stop.
         for id in std::mem::take(&mut state.queue) {
             state.jobs.remove(&id);
+        }
+        for job in state.jobs.values() {
+            if job.status == JobStatus::Running {
+                job.progress.cancel();
+            }
         }
         drop(state);
         self.shared.work.notify_all();
@@ -747,6 +774,62 @@ mod tests {
         assert!(queue.get(&job.id).is_none(), "the result was discarded");
         assert!(queue.is_empty());
         wait_until(|| recorder.outcomes.lock().unwrap().contains(&"cancelled"));
+    }
+
+    #[test]
+    fn a_running_job_that_checks_for_cancellation_stops_when_deleted() {
+        let queue = JobQueue::new(1, 1);
+        let recorder = Arc::new(Recorder::default());
+        queue.set_observer(recorder.clone());
+        let (reported, started) = mpsc::channel();
+        // runs until asked to stop (or fails the test after a minute)
+        let task: Task = Box::new(move |progress| {
+            let _ = reported.send(());
+            let deadline = Instant::now() + Duration::from_secs(60);
+            while Instant::now() < deadline {
+                crate::certify::checkpoint(progress)?;
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            Ok(fixture::certificate())
+        });
+        let job = queue.submit_task(task).unwrap();
+        started.recv().unwrap();
+        assert!(queue.delete(&job.id));
+        wait_until(|| queue.in_flight() == 0);
+        wait_until(|| recorder.outcomes.lock().unwrap().contains(&"cancelled"));
+        let next = queue.submit_task(instant_ok()).unwrap();
+        assert_eq!(finished(&queue, &next.id).status, JobStatus::Done);
+    }
+
+    #[test]
+    fn the_engine_stops_at_a_checkpoint_once_cancelled() {
+        /// Cancelled after `after` progress reports.
+        struct CancelAfter {
+            reports: AtomicUsize,
+            after: usize,
+        }
+        impl Progress for CancelAfter {
+            fn report(&self, _fraction: f64) {
+                self.reports.fetch_add(1, Ordering::SeqCst);
+            }
+            fn cancelled(&self) -> bool {
+                self.reports.load(Ordering::SeqCst) >= self.after
+            }
+        }
+        let path = crate::certify::ring_example(crate::certify::RingRegime::Kink, 12, 11).unwrap();
+        for after in [1, 3] {
+            let progress = CancelAfter {
+                reports: AtomicUsize::new(0),
+                after,
+            };
+            let outcome = crate::certify::certify(&path, &progress);
+            assert!(
+                matches!(outcome, Err(CertifyError::Cancelled)),
+                "{outcome:?}"
+            );
+        }
+        let whole = crate::certify::certify(&path, &crate::certify::NoProgress);
+        assert!(whole.is_ok());
     }
 
     #[test]

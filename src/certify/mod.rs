@@ -31,9 +31,26 @@ pub use output::Certificate;
 /// Engine version recorded in every certificate.
 pub const ENGINE_VERSION: &str = concat!("htsched-certify/", env!("CARGO_PKG_VERSION"));
 
-/// Reports progress in [0, 1] while a certificate is computed. Called from the worker thread.
+/// Reports progress in [0, 1] while a certificate is computed, and asks whether to stop. Called
+/// from the worker thread.
 pub trait Progress: Send + Sync {
     fn report(&self, fraction: f64);
+
+    /// True once the caller no longer wants the certificate: the engine then stops at its next
+    /// checkpoint (every segment batch, bisection step and Φ window) with
+    /// [`CertifyError::Cancelled`].
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// `Err(Cancelled)` once `progress` asks to stop.
+pub(crate) fn checkpoint(progress: &dyn Progress) -> Result<()> {
+    if progress.cancelled() {
+        Err(CertifyError::Cancelled)
+    } else {
+        Ok(())
+    }
 }
 
 /// Ignore progress.
