@@ -358,3 +358,75 @@ pub struct DirectionInput {
     pub d_rewards: Vec<Vec<f64>>,
     pub d_transitions: Vec<Vec<Vec<f64>>>,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn transitions(text: &str) -> Result<TransitionsInput, String> {
+        serde_json::from_str(text).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn dense_and_sparse_rows_are_told_apart_by_their_first_entry() {
+        // integers are probabilities too
+        match transitions("[[[1, 0], [0.5, 0.5]], [[0, 1], [1e0, 0]]]").unwrap() {
+            TransitionsInput::Dense(p) => {
+                assert_eq!(
+                    p,
+                    vec![
+                        vec![vec![1.0, 0.0], vec![0.5, 0.5]],
+                        vec![vec![0.0, 1.0], vec![1.0, 0.0]]
+                    ]
+                );
+            }
+            TransitionsInput::Sparse(_) => panic!("dense rows read as sparse"),
+        }
+        // an empty row waits for the others' layout
+        match transitions("[[[], [[1, 1]]], [[[0, 0.25], [1, 0.75]], [[0, 1]]]]").unwrap() {
+            TransitionsInput::Sparse(p) => {
+                assert_eq!(p[0], vec![vec![], vec![(1, 1.0)]]);
+                assert_eq!(p[1], vec![vec![(0, 0.25), (1, 0.75)], vec![(0, 1.0)]]);
+            }
+            TransitionsInput::Dense(_) => panic!("sparse rows read as dense"),
+        }
+        assert!(matches!(
+            transitions("[[[]]]").unwrap(),
+            TransitionsInput::Dense(_)
+        ));
+    }
+
+    #[test]
+    fn a_kernel_serialises_and_parses_back_to_itself() {
+        for text in [
+            "[[[0.25, 0.75]], [[1, 0]]]",
+            "[[[[1, 0.5], [0, 0.5]]], [[[1, 1]]]]",
+        ] {
+            let t = transitions(text).unwrap();
+            let again = transitions(&serde_json::to_string(&t).unwrap()).unwrap();
+            assert_eq!(format!("{t:?}"), format!("{again:?}"));
+        }
+    }
+
+    #[test]
+    fn malformed_rows_say_what_is_wrong() {
+        let cases = [
+            (
+                "[[[0.5, [1, 0.5]]]]",
+                "entry 1 is an [s', p] pair where this knot's transitions hold probabilities",
+            ),
+            (
+                "[[[[0, 1]]], [[0.5, 0.5]]]",
+                "entry 0 is a probability where this knot's transitions hold [s', p] pairs",
+            ),
+            ("[[[[0, 0.5, 1]]]]", "invalid length 3"),
+            ("[[[[-1, 1]]]]", "invalid value"),
+            ("[[[\"x\"]]]", "a probability or an [s', p] pair"),
+            ("[[0.5]]", "a transition row"),
+        ];
+        for (text, words) in cases {
+            let e = transitions(text).unwrap_err();
+            assert!(e.contains(words), "{text}: `{e}` lacks `{words}`");
+        }
+    }
+}
