@@ -397,6 +397,28 @@ mod tests {
     }
 
     #[test]
+    fn probabilities_are_read_correctly_rounded() {
+        // 17-significant-digit decimals, as numpy and Rust print them: serde_json's default
+        // float parser misrounds about one in ten of these by an ulp; `float_roundtrip` is exact
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let digits: Vec<String> = (0..2000)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                format!("0.{:017}", state % 100_000_000_000_000_000)
+            })
+            .collect();
+        let text = format!("[[[{}]]]", digits.join(","));
+        let TransitionsInput::Dense(p) = transitions(&text).unwrap() else {
+            panic!("dense")
+        };
+        for (x, d) in p[0][0].iter().zip(&digits) {
+            assert_eq!(x.to_bits(), d.parse::<f64>().unwrap().to_bits(), "{d}");
+        }
+    }
+
+    #[test]
     fn a_kernel_serialises_and_parses_back_to_itself() {
         for text in [
             "[[[0.25, 0.75]], [[1, 0]]]",
