@@ -144,7 +144,7 @@ pub fn run(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
     let dual = DualNorm::new(&input.metric, model.n_states)?;
     let validate_ms = ms_since(start);
     progress.report(0.01);
-    let job = Job {
+    let validated = Validated {
         input,
         model: &model,
         opts: &opts,
@@ -157,12 +157,12 @@ pub fn run(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
     if faer::get_global_parallelism().degree() > 1 {
         std::thread::scope(|scope| {
             let side = scope.spawn(|| side_work(input, &model, &dual));
-            job.run(progress, || {
+            validated.run(progress, || {
                 side.join().expect("the side work does not panic")
             })
         })
     } else {
-        job.run(progress, || side_work(input, &model, &dual))
+        validated.run(progress, || side_work(input, &model, &dual))
     }
 }
 
@@ -191,7 +191,7 @@ fn side_work(input: &PathInput, model: &Model, dual: &DualNorm) -> SideWork {
 }
 
 /// A validated input on its way to a certificate.
-struct Job<'j, 'a> {
+struct Validated<'j, 'a> {
     input: &'j PathInput,
     model: &'j Model<'a>,
     opts: &'j options::Options,
@@ -200,11 +200,11 @@ struct Job<'j, 'a> {
     validate_ms: f64,
 }
 
-impl Job<'_, '_> {
+impl Validated<'_, '_> {
     /// The walk, Φ, then everything assembled; `side` delivers the [`SideWork`] once the
     /// solves are done.
     fn run(&self, progress: &dyn Progress, side: impl FnOnce() -> SideWork) -> Result<Certificate> {
-        let Job {
+        let Validated {
             input,
             model,
             opts,
