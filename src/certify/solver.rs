@@ -185,24 +185,20 @@ struct SegmentKernels {
     k1: Kernel,
 }
 
-/// One knot's kernel: dense S×SA with column s·A + a = P(·|s,a), or SA compressed rows.
+/// One knot's kernel (or a policy's rows of it): dense, one column per row P(·|s,a), or
+/// compressed rows in one allocation each (the input's rows are separate small vectors, and
+/// gathering through them was 4× slower than the sparse LU solves themselves).
 enum Kernel {
     Dense(Mat<f64>),
     Sparse(Csr),
 }
 
-/// P_{k,π} and P_{k+1,π} of one policy on the current segment.
+/// P_{k,π} and P_{k+1,π} of one policy on the current segment: the rows s·A + π(s) of the
+/// segment's kernels (dense: S×S with column s = P(·|s,π(s)), that is Pᵀ).
 struct PolicyKernels {
     pi: Vec<usize>,
-    rows: PolicyRows,
-}
-
-enum PolicyRows {
-    /// S×S, column s = P(·|s,π(s)) (that is, Pᵀ), for BLAS-3 products.
-    Dense { p0: Mat<f64>, p1: Mat<f64> },
-    /// Compressed rows in one allocation each: the input's rows are separate small vectors,
-    /// and gathering through them was 4× slower than the sparse LU solves themselves.
-    Sparse { c0: Csr, c1: Csr },
+    k0: Kernel,
+    k1: Kernel,
 }
 
 /// Compressed sparse rows.
@@ -893,55 +889,25 @@ impl<'m, 'a> Solver<'m, 'a> {
     pub fn kernel_apply(&mut self, loci: &[Locus], x: &Mat<f64>) -> (Mat<f64>, Mat<f64>) {
         let seg = same_segment(loci);
         self.load_segment(seg);
-        let m = self.model;
-        let SA = m.n_states * m.n_actions;
-        let n = loci.len();
-        let mut pv = Mat::<f64>::zeros(SA, n);
-        let mut dpv = Mat::<f64>::zeros(SA, n);
         let k = self.kernels.as_ref().expect("segment loaded");
-        match (&k.k0, &k.k1) {
-            (Kernel::Dense(k0), Kernel::Dense(k1)) => {
-                let par = faer::get_global_parallelism();
-                matmul(
-                    pv.as_mut(),
-                    Accum::Replace,
-                    k0.transpose(),
-                    x.as_ref(),
-                    1.0,
-                    par,
-                );
-                matmul(
-                    dpv.as_mut(),
-                    Accum::Replace,
-                    k1.transpose(),
-                    x.as_ref(),
-                    1.0,
-                    par,
-                );
-            }
-            (Kernel::Sparse(k0), Kernel::Sparse(k1)) => {
-                for j in 0..n {
-                    k0.apply(x.col_as_slice(j), pv.col_as_slice_mut(j));
-                    k1.apply(x.col_as_slice(j), dpv.col_as_slice_mut(j));
-                }
-            }
-            _ => unreachable!("both knots share the model's layout"),
-        }
+        // pv holds P_k x and dpv P_{k+1} x until combined
+        let (mut pv, mut dpv) = pair_products(&k.k0, &k.k1, x);
         for (j, l) in loci.iter().enumerate() {
             let w = l.wt.w;
-            let (p, d) = (pv.col_as_slice_mut(j), dpv.col_as_slice_mut(j));
-            for i in 0..SA {
-                // p holds P_k x and d holds P_{k+1} x
-                let delta = d[i] - p[i];
-                d[i] = delta;
-                p[i] += w * delta;
+            for (p, d) in pv
+                .col_as_slice_mut(j)
+                .iter_mut()
+                .zip(dpv.col_as_slice_mut(j))
+            {
+                *d -= *p;
+                *p += w * *d;
             }
         }
         (pv, dpv)
     }
 
-    /// Makes the caches belong to segment `seg`: a dense model's two knot kernels are copied
-    /// into contiguous matrices (reusing the right knot when moving to the next segment).
+    /// Makes the caches belong to segment `seg`: its two knot kernels are copied into
+    /// contiguous storage (reusing the right knot when moving to the next segment).
     fn load_segment(&mut self, seg: usize) {
         if self.cache_seg == Some(seg) {
             return;
@@ -976,7 +942,7 @@ impl<'m, 'a> Solver<'m, 'a> {
         Kernel::Dense(out)
     }
 
-    /// Index of this policy's kernels on the current segment (dense models).
+    /// Index of this policy's kernels on the current segment.
     fn policy_index(&mut self, pi: &[usize]) -> usize {
         if let Some(i) = self.policies.iter().position(|p| p.pi == pi) {
             return i;
@@ -986,30 +952,22 @@ impl<'m, 'a> Solver<'m, 'a> {
         }
         let (S, A) = (self.model.n_states, self.model.n_actions);
         let k = self.kernels.as_ref().expect("segment loaded");
-        let rows = match (&k.k0, &k.k1) {
-            (Kernel::Dense(k0), Kernel::Dense(k1)) => {
-                let pick = |m: &Mat<f64>| {
-                    let mut out = Mat::<f64>::zeros(S, S);
-                    for s in 0..S {
-                        out.col_as_slice_mut(s)
-                            .copy_from_slice(m.col_as_slice(s * A + pi[s]));
-                    }
-                    out
-                };
-                PolicyRows::Dense {
-                    p0: pick(k0),
-                    p1: pick(k1),
+        let pick = |k: &Kernel| match k {
+            Kernel::Dense(m) => {
+                let mut out = Mat::<f64>::zeros(S, S);
+                for s in 0..S {
+                    out.col_as_slice_mut(s)
+                        .copy_from_slice(m.col_as_slice(s * A + pi[s]));
                 }
+                Kernel::Dense(out)
             }
-            (Kernel::Sparse(k0), Kernel::Sparse(k1)) => PolicyRows::Sparse {
-                c0: k0.select((0..S).map(|s| s * A + pi[s])),
-                c1: k1.select((0..S).map(|s| s * A + pi[s])),
-            },
-            _ => unreachable!("both knots share the model's layout"),
+            Kernel::Sparse(c) => Kernel::Sparse(c.select((0..S).map(|s| s * A + pi[s]))),
         };
+        let (k0, k1) = (pick(&k.k0), pick(&k.k1));
         self.policies.push(PolicyKernels {
             pi: pi.to_vec(),
-            rows,
+            k0,
+            k1,
         });
         self.policies.len() - 1
     }
@@ -1021,7 +979,9 @@ impl<'m, 'a> Solver<'m, 'a> {
             self.factorize_sparse(pi, l)?
         } else {
             let i = self.policy_index(pi);
-            let PolicyRows::Dense { p0, p1 } = &self.policies[i].rows else {
+            let (Kernel::Dense(p0), Kernel::Dense(p1)) =
+                (&self.policies[i].k0, &self.policies[i].k1)
+            else {
                 unreachable!("a dense model has dense policy kernels")
             };
             let (g, w) = (self.model.gamma, l.wt.w);
@@ -1092,19 +1052,18 @@ impl<'m, 'a> Solver<'m, 'a> {
     }
 }
 
-/// Y_j = P_π(τ_j) X_j for every column: two BLAS-3 products with the policy kernels (dense), or
-/// two compressed-row products per column (sparse).
-fn policy_apply(kernels: &PolicyKernels, loci: &[Locus], x: &Mat<f64>) -> Mat<f64> {
-    let (n, m) = (x.nrows(), x.ncols());
-    let mut y = Mat::<f64>::zeros(n, m);
-    let mut y1 = Mat::<f64>::zeros(n, m);
-    match &kernels.rows {
-        PolicyRows::Dense { p0, p1 } => {
+/// (k0·X, k1·X): two BLAS-3 products (dense), or two compressed-row products per column.
+fn pair_products(k0: &Kernel, k1: &Kernel, x: &Mat<f64>) -> (Mat<f64>, Mat<f64>) {
+    let n = x.ncols();
+    match (k0, k1) {
+        (Kernel::Dense(k0), Kernel::Dense(k1)) => {
             let par = faer::get_global_parallelism();
+            let mut y0 = Mat::<f64>::zeros(k0.ncols(), n);
+            let mut y1 = Mat::<f64>::zeros(k1.ncols(), n);
             matmul(
-                y.as_mut(),
+                y0.as_mut(),
                 Accum::Replace,
-                p0.transpose(),
+                k0.transpose(),
                 x.as_ref(),
                 1.0,
                 par,
@@ -1112,19 +1071,30 @@ fn policy_apply(kernels: &PolicyKernels, loci: &[Locus], x: &Mat<f64>) -> Mat<f6
             matmul(
                 y1.as_mut(),
                 Accum::Replace,
-                p1.transpose(),
+                k1.transpose(),
                 x.as_ref(),
                 1.0,
                 par,
             );
+            (y0, y1)
         }
-        PolicyRows::Sparse { c0, c1 } => {
-            for j in 0..m {
-                c0.apply(x.col_as_slice(j), y.col_as_slice_mut(j));
-                c1.apply(x.col_as_slice(j), y1.col_as_slice_mut(j));
+        (Kernel::Sparse(k0), Kernel::Sparse(k1)) => {
+            let rows = k0.ptr.len() - 1;
+            let mut y0 = Mat::<f64>::zeros(rows, n);
+            let mut y1 = Mat::<f64>::zeros(rows, n);
+            for j in 0..n {
+                k0.apply(x.col_as_slice(j), y0.col_as_slice_mut(j));
+                k1.apply(x.col_as_slice(j), y1.col_as_slice_mut(j));
             }
+            (y0, y1)
         }
+        _ => unreachable!("both knots share the model's layout"),
     }
+}
+
+/// Y_j = P_π(τ_j) X_j = P_{k,π}X_j + w_j(P_{k+1,π} − P_{k,π})X_j for every column.
+fn policy_apply(kernels: &PolicyKernels, loci: &[Locus], x: &Mat<f64>) -> Mat<f64> {
+    let (mut y, y1) = pair_products(&kernels.k0, &kernels.k1, x);
     for (j, l) in loci.iter().enumerate() {
         let w = l.wt.w;
         for (a, b) in y.col_as_slice_mut(j).iter_mut().zip(y1.col_as_slice(j)) {
@@ -1136,39 +1106,13 @@ fn policy_apply(kernels: &PolicyKernels, loci: &[Locus], x: &Mat<f64>) -> Mat<f6
 
 /// (P_{k+1,π} − P_{k,π}) x.
 fn policy_difference(kernels: &PolicyKernels, x: &[f64]) -> Vec<f64> {
-    let n = x.len();
-    let mut y0 = vec![0.0; n];
-    let mut y1 = vec![0.0; n];
-    match &kernels.rows {
-        PolicyRows::Dense { p0, p1 } => {
-            let xm = Mat::<f64>::from_fn(n, 1, |i, _| x[i]);
-            let par = faer::get_global_parallelism();
-            let mut y = Mat::<f64>::zeros(n, 1);
-            matmul(
-                y.as_mut(),
-                Accum::Replace,
-                p0.transpose(),
-                xm.as_ref(),
-                1.0,
-                par,
-            );
-            y0.copy_from_slice(y.col_as_slice(0));
-            matmul(
-                y.as_mut(),
-                Accum::Replace,
-                p1.transpose(),
-                xm.as_ref(),
-                1.0,
-                par,
-            );
-            y1.copy_from_slice(y.col_as_slice(0));
-        }
-        PolicyRows::Sparse { c0, c1 } => {
-            c0.apply(x, &mut y0);
-            c1.apply(x, &mut y1);
-        }
-    }
-    y1.iter().zip(&y0).map(|(a, b)| a - b).collect()
+    let xm = Mat::<f64>::from_fn(x.len(), 1, |i, _| x[i]);
+    let (y0, y1) = pair_products(&kernels.k0, &kernels.k1, &xm);
+    y1.col_as_slice(0)
+        .iter()
+        .zip(y0.col_as_slice(0))
+        .map(|(a, b)| a - b)
+        .collect()
 }
 
 fn argmax_lowest(x: &[f64]) -> usize {
