@@ -115,6 +115,8 @@ class Transport:
         retries: how many times a retryable failure is retried (``0`` = never).
         backoff: base of the exponential back-off, in seconds.
         max_idle: idle connections kept for reuse.
+        keepalive_expiry: an idle connection older than this many seconds is not reused (servers
+            close idle connections after a while; hyper after 30 s).
         headers: extra headers sent with every request.
         sleep: the function used to wait between attempts (tests replace it).
     """
@@ -127,6 +129,7 @@ class Transport:
         retries: int = 3,
         backoff: float = 0.2,
         max_idle: int = 4,
+        keepalive_expiry: float = 10.0,
         headers: Optional[Headers] = None,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
@@ -148,7 +151,8 @@ class Transport:
         if headers:
             self.headers.update(headers)
         self._sleep = sleep
-        self._idle: List[http.client.HTTPConnection] = []
+        self.keepalive_expiry = keepalive_expiry
+        self._idle: List[Tuple[http.client.HTTPConnection, float]] = []
         self._lock = threading.Lock()
         self._closed = False
 
@@ -159,18 +163,24 @@ class Transport:
         return cls(self.host, self.port, timeout=self.timeout)
 
     def _acquire(self) -> http.client.HTTPConnection:
+        now = time.monotonic()
+        stale: List[http.client.HTTPConnection] = []
+        found: Optional[http.client.HTTPConnection] = None
         with self._lock:
             while self._idle:
-                conn = self._idle.pop()
-                if not _is_dropped(conn):
-                    return conn
-                conn.close()
-        return self._new_connection()
+                conn, since = self._idle.pop()
+                if now - since <= self.keepalive_expiry and not _is_dropped(conn):
+                    found = conn
+                    break
+                stale.append(conn)
+        for conn in stale:
+            conn.close()
+        return found if found is not None else self._new_connection()
 
     def _release(self, conn: http.client.HTTPConnection) -> None:
         with self._lock:
             if not self._closed and len(self._idle) < self.max_idle and conn.sock is not None:
-                self._idle.append(conn)
+                self._idle.append((conn, time.monotonic()))
                 return
         conn.close()
 
@@ -179,7 +189,7 @@ class Transport:
         with self._lock:
             self._closed = True
             idle, self._idle = self._idle, []
-        for conn in idle:
+        for conn, _ in idle:
             conn.close()
 
     def url(self, path: str, query: Optional[Mapping[str, Any]] = None) -> str:
@@ -205,8 +215,7 @@ class Transport:
         else:
             delay = self.backoff * (2**attempt)
             delay += random.uniform(0, delay * 0.1)
-        if delay > 0:
-            self._sleep(delay)
+        self._sleep(max(0.0, delay))
 
     # -- buffered requests ----------------------------------------------------------------
 
@@ -276,7 +285,9 @@ class Transport:
                     attempt += 1
                     continue
                 raise self._connection_failed(exc, phase, method, target, timed_out, attempt)
-            if resp.will_close:
+            if resp.will_close or resp.status >= 400:
+                # A refusal may come before the body was read; the server then closes the
+                # connection a moment later, so it is not reused.
                 conn.close()
             else:
                 self._release(conn)
@@ -430,7 +441,7 @@ class Transport:
         except BaseException:
             conn.close()
             raise
-        if early or resp.will_close:
+        if early or resp.will_close or resp.status >= 400:
             conn.close()
         else:
             self._release(conn)

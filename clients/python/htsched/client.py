@@ -140,6 +140,7 @@ class Client:
         backoff: first pause between attempts in seconds; it doubles at every retry.
         headers: extra headers for every request (an auth header for a proxy, say).
         max_idle: idle keep-alive connections kept in the pool.
+        keepalive_expiry: seconds after which an idle connection is not reused.
     """
 
     def __init__(
@@ -151,6 +152,7 @@ class Client:
         *,
         headers: Optional[Mapping[str, str]] = None,
         max_idle: int = 4,
+        keepalive_expiry: float = 10.0,
     ) -> None:
         if base_url is None:
             base_url = os.environ.get("HTSCHED_URL", DEFAULT_URL)
@@ -160,6 +162,7 @@ class Client:
             retries=retries,
             backoff=backoff,
             max_idle=max_idle,
+            keepalive_expiry=keepalive_expiry,
             headers=headers,
         )
 
