@@ -223,7 +223,6 @@ class ServerProcess:
             stdout=self._log,
             stderr=subprocess.STDOUT,
             env=environment,
-            cwd=str(self._dir),
         )
         deadline = time.monotonic() + self.startup_timeout
         try:
