@@ -1,0 +1,504 @@
+"""The generic harness: tuning on tuning seeds, paired test runs, statistics, targets.
+
+A task is anything with `name`, `group`, `grid` (list of base dicts), `metric`,
+`higher_is_better`, `control` and `run(method_cfg, base, seed, drifting, server_url) -> dict`
+(the result carries at least `metric` and `diverged`, optionally `curve`, `history`,
+`true_drift`). The tabular tasks live in `evals.tasks`; deep tasks are adapted from
+`evals.deep` by `DeepTask`.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import json
+import math
+import time
+import traceback
+from typing import Any
+
+import numpy as np
+
+from . import service
+from .tasks import KINDS, Task
+
+STATIC = "static"
+
+
+# --------------------------------------------------------------------------------------------
+# configuration and tasks
+# --------------------------------------------------------------------------------------------
+
+
+def task_config(cfg: dict, name: str, quick: bool) -> dict:
+    tc = cfg["tasks"][name]
+    d = copy.deepcopy(cfg["task_defaults"].get(tc["kind"], {}))
+    d.update(copy.deepcopy(tc))
+    if quick:
+        d.update(copy.deepcopy(cfg.get("quick", {}).get(tc["kind"], {})))
+        d.update(copy.deepcopy(tc.get("quick", {})))
+    return d
+
+
+def tabular_tasks(cfg: dict, quick: bool, groups: set[str] | None) -> dict[str, Task]:
+    out = {}
+    for name, tc in cfg["tasks"].items():
+        group = tc.get("group", tc["kind"])
+        if groups is not None and group not in groups:
+            continue
+        out[name] = KINDS[tc["kind"]](name, task_config(cfg, name, quick))
+    return out
+
+
+class DeepTask(Task):
+    """Adapter of an `evals.deep` task to the harness protocol (metric "area", higher is better).
+
+    `evals.deep.run_episode_task(task, method_cfg, base, seed, server_url, quick)` is called; if it
+    also takes a `drifting` keyword, stationary runs (for the stationary-tuned base) are possible,
+    otherwise they are reported as n/a.
+    """
+
+    metric = "area"
+    higher_is_better = True
+
+    def __init__(self, name: str, spec: Any, quick: bool, cfg: dict):
+        import evals.deep as deep
+
+        self.name = name
+        self.group = "deep"
+        self.spec = spec
+        self.quick = quick
+        self.cfg = {"session_overrides": cfg.get("deep", {}).get("session_overrides", {})}
+        self.cfg["session_overrides"].update(_spec_get(spec, "session_overrides", {}) or {})
+        self.grid = [dict(g) for g in deep.tune_grid(name)]
+        self.control = bool(_spec_get(spec, "control", False))
+        self._fn = deep.run_episode_task
+        try:
+            self._takes_drifting = "drifting" in inspect.signature(self._fn).parameters
+        except (TypeError, ValueError):
+            self._takes_drifting = False
+
+    def run(self, method_cfg, base, seed, drifting, server_url=None):
+        kwargs = {}
+        if self._takes_drifting:
+            kwargs["drifting"] = bool(drifting and not self.control)
+        elif not drifting and not self.control:
+            raise service.NotAvailable("n/a (deep task has no stationary variant)")
+        out = dict(self._fn(self.name, method_cfg, base, seed, server_url, self.quick, **kwargs))
+        out.setdefault("metric", out.get("area", math.nan))
+        out.setdefault("diverged", False)
+        return out
+
+
+def _spec_get(spec, key, default=None):
+    if isinstance(spec, dict):
+        return spec.get(key, default)
+    return getattr(spec, key, default)
+
+
+def deep_tasks(cfg: dict, quick: bool) -> tuple[dict[str, Task], str | None]:
+    """The deep tasks, or ({}, why not)."""
+    try:
+        import evals.deep as deep  # noqa: F401 - lazy: may need torch
+    except Exception as e:  # noqa: BLE001 - any import failure means "skip with a note"
+        return {}, f"evals.deep not importable ({type(e).__name__}: {e})"
+    try:
+        names = list(deep.TASKS)
+        return {n: DeepTask(n, deep.TASKS[n], quick, cfg) for n in names}, None
+    except Exception as e:  # noqa: BLE001
+        return {}, f"evals.deep failed to describe its tasks ({type(e).__name__}: {e})"
+
+
+def all_tasks(cfg: dict, quick: bool, groups: set[str] | None):
+    tasks = tabular_tasks(cfg, quick, groups)
+    note = None
+    if groups is None or "deep" in groups:
+        dt, note = deep_tasks(cfg, quick)
+        tasks.update(dt)
+    return tasks, note
+
+
+# --------------------------------------------------------------------------------------------
+# jobs (run in worker processes)
+# --------------------------------------------------------------------------------------------
+
+_W: dict[str, Any] = {}
+
+
+def worker_init(cfg: dict, quick: bool, groups, url: str | None):
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:  # one BLAS thread per worker: two workers already fill the two cores
+        import threadpoolctl  # type: ignore
+
+        threadpoolctl.threadpool_limits(1)
+    except Exception:  # noqa: BLE001
+        pass
+    _W["cfg"], _W["quick"], _W["groups"], _W["url"] = cfg, quick, groups, url
+    _W["tasks"] = None
+
+
+def _tasks():
+    if _W.get("tasks") is None:
+        _W["tasks"], _ = all_tasks(_W["cfg"], _W["quick"], _W["groups"])
+    return _W["tasks"]
+
+
+def job_key(task: str, method: str, base: dict, seed: int, drifting: bool) -> str:
+    return json.dumps([task, method, base, int(seed), bool(drifting)], sort_keys=True)
+
+
+def run_job(key: str) -> tuple[str, dict]:
+    task_name, method, base, seed, drifting = json.loads(key)
+    t0 = time.time()
+    try:
+        task = _tasks()[task_name]
+        mcfg = None
+        if method != STATIC and not _W["url"]:
+            raise service.NotAvailable("n/a (no server)")
+        if method != STATIC:
+            mcfg = service.method_config(_W["cfg"], task.cfg, method, base)
+        out = task.run(mcfg, base, seed, drifting, _W["url"])
+        if mcfg is not None:
+            out["session_config"] = mcfg["session_config"]
+            out["snapshot_mode"] = service.snapshot_mode()
+    except service.NotAvailable as e:
+        out = {"na": str(e)}
+    except Exception as e:  # noqa: BLE001 - one failed run must not stop the suite
+        out = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()[-2000:]}
+    out["wall_s"] = time.time() - t0
+    return key, out
+
+
+def run_jobs(keys: list[str], pool, log, label: str) -> dict[str, dict]:
+    results: dict[str, dict] = {}
+    if not keys:
+        return results
+    t0 = time.time()
+    n = len(keys)
+    it = pool.imap_unordered(run_job, keys) if pool is not None else map(run_job, keys)
+    for i, (key, out) in enumerate(it, 1):
+        results[key] = out
+        if "error" in out:
+            log(f"  [{label}] ERROR {key}: {out['error']}")
+        if i == n or i % max(1, n // 10) == 0:
+            log(f"  [{label}] {i}/{n} runs, {time.time() - t0:.0f} s")
+    return results
+
+
+# --------------------------------------------------------------------------------------------
+# tuning
+# --------------------------------------------------------------------------------------------
+
+
+def tuning_keys(tasks: dict[str, Task], seeds: list[int]) -> list[str]:
+    keys = []
+    for name, task in tasks.items():
+        modes = [False] if task.control else [True, False]
+        for g in task.grid:
+            for s in seeds:
+                for drifting in modes:
+                    keys.append(job_key(name, STATIC, g, s, drifting))
+    return keys
+
+
+def choose(task: Task, res: dict, seeds: list[int], drifting: bool):
+    """Best grid point on the tuning seeds (mean metric; a diverged/failed run counts as worst)."""
+    rows = []
+    for g in task.grid:
+        vals = []
+        for s in seeds:
+            out = res.get(job_key(task.name, STATIC, g, s, drifting), {})
+            if "na" in out:
+                vals = None
+                break
+            m = out.get("metric", math.nan)
+            vals.append(m if (m is not None and math.isfinite(m) and not out.get("diverged")) else math.nan)
+        if vals is None:
+            rows.append({"base": g, "mean": None, "na": True})
+            continue
+        v = np.array(vals, float)
+        worst = np.isnan(v).any()
+        rows.append({"base": g, "mean": None if worst else float(v.mean()), "values": vals})
+    ok = [r for r in rows if r.get("mean") is not None]
+    if not ok:
+        return None, rows
+    sign = -1.0 if task.higher_is_better else 1.0
+    best = min(ok, key=lambda r: sign * r["mean"])
+    return best["base"], rows
+
+
+# --------------------------------------------------------------------------------------------
+# test runs
+# --------------------------------------------------------------------------------------------
+
+
+def test_plan(tasks, bases: dict, cfg: dict, seeds: list[int]):
+    """{task: {label: {seed: key}}} and the unique keys. Labels: static_hindsight,
+    static_stationary and `<method>@<base>` for every schedule method and base."""
+    plan: dict[str, dict[str, dict[int, str | None]]] = {}
+    keys: list[str] = []
+    for name, task in tasks.items():
+        drifting = not task.control
+        b = bases[name]
+        labels: dict[str, tuple[str, dict | None]] = {
+            "static_hindsight": (STATIC, b.get("hindsight")),
+            "static_stationary": (STATIC, b.get("stationary")),
+        }
+        for m in cfg["schedule_methods"]:
+            for which in cfg["bases"]:
+                labels[f"{m}@{which}"] = (m, b.get(which))
+        plan[name] = {}
+        for label, (method, base) in labels.items():
+            plan[name][label] = {}
+            for s in seeds:
+                if base is None:
+                    plan[name][label][s] = None
+                    continue
+                k = job_key(name, method, base, s, drifting)
+                plan[name][label][s] = k
+                if k not in keys:
+                    keys.append(k)
+    return plan, keys
+
+
+# --------------------------------------------------------------------------------------------
+# statistics
+# --------------------------------------------------------------------------------------------
+
+
+def mean_se(x) -> tuple[float, float]:
+    x = np.asarray([v for v in x if v is not None and math.isfinite(v)], float)
+    if len(x) == 0:
+        return math.nan, math.nan
+    if len(x) == 1:
+        return float(x[0]), math.nan
+    return float(x.mean()), float(x.std(ddof=1) / math.sqrt(len(x)))
+
+
+def pearson(x, y) -> float:
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    if len(x) < 3 or x.std() == 0 or y.std() == 0:
+        return math.nan
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+PROXIES = ["raw_pl", "raw_curv", "raw_kink", "smoothed_pl", "smoothed_curv", "smoothed_kink"]
+
+
+def true_drift_series(td, hist_ticks) -> dict[str, np.ndarray]:
+    """Normalise a task's `true_drift` to {name: values aligned with the history's ticks}."""
+    out: dict[str, np.ndarray] = {}
+    if td is None or hist_ticks is None:
+        return out
+    ticks = np.asarray(hist_ticks, float)
+    if isinstance(td, dict):
+        tt = td.get("tick")
+        for name, vals in td.items():
+            if name == "tick" or not isinstance(vals, (list, tuple, np.ndarray)):
+                continue
+            vals = np.asarray(vals, float)
+            if tt is not None and len(tt) == len(vals):
+                lookup = dict(zip(np.asarray(tt, float).tolist(), vals.tolist()))
+                out[name] = np.array([lookup.get(t, math.nan) for t in ticks.tolist()])
+            elif len(vals) == len(ticks):
+                out[name] = vals
+    elif isinstance(td, (list, tuple, np.ndarray)):
+        vals = np.asarray(td, float)
+        if len(vals) == len(ticks):
+            out["drift"] = vals
+    return out
+
+
+def run_summary(out: dict) -> dict:
+    """Scalars of one run (kept for every seed in results.json)."""
+    s = {k: out[k] for k in out if isinstance(out[k], (int, float, bool, str)) or out[k] is None}
+    s.pop("traceback", None)
+    hist = out.get("history")
+    if isinstance(hist, dict) and hist.get("tick"):
+        applied = np.asarray(hist.get("applied", []), float)
+        n_ticks = len(hist["tick"])
+        s["ticks"] = n_ticks
+        s["changes"] = int(np.nansum(applied)) if len(applied) else None
+        s["changes_per_100_ticks"] = (100.0 * s["changes"] / n_ticks) if n_ticks and s["changes"] is not None else None
+        for k in ("eta", "depth", "budget"):
+            v = np.asarray(hist.get(k, []), float)
+            if len(v) and np.isfinite(v).any():
+                s[f"{k}_mean"] = float(np.nanmean(v))
+        td = true_drift_series(out.get("true_drift"), hist["tick"])
+        corr = {}
+        for dname, dvals in td.items():
+            for p in PROXIES:
+                if p in hist:
+                    corr[f"{p}~{dname}"] = pearson(hist[p], dvals)
+        s["corr"] = corr
+    return s
+
+
+def _better(m, ref, hib):
+    return (m > ref) if hib else (m < ref)
+
+
+def compare(task: Task, plan_t: dict, results: dict, seeds: list[int]) -> dict:
+    """Per label: metric mean ± se, paired relative difference vs static_hindsight and vs the
+    static learner with the same base (± se), seeds better, divergences, changes/100 ticks."""
+    hib = task.higher_is_better
+
+    def metric_of(label):
+        vals, na, err = [], None, None
+        for s in seeds:
+            k = plan_t[label].get(s)
+            if k is None:
+                return None, "n/a (no base: tuning unavailable)", None
+            out = results.get(k, {})
+            if "na" in out:
+                return None, out["na"], None
+            if "error" in out:
+                err = out["error"]
+                vals.append(math.nan)
+                continue
+            m = out.get("metric", math.nan)
+            vals.append(math.nan if out.get("diverged") or m is None else float(m))
+        return vals, na, err
+
+    table = {}
+    ref_vals, _, _ = metric_of("static_hindsight")
+    for label in plan_t:
+        vals, na, err = metric_of(label)
+        row: dict[str, Any] = {"label": label}
+        if vals is None:
+            row["na"] = na
+            table[label] = row
+            continue
+        outs = [results.get(plan_t[label][s], {}) for s in seeds]
+        row["per_seed"] = vals
+        row["diverged"] = int(sum(bool(o.get("diverged")) for o in outs))
+        row["errors"] = int(sum("error" in o for o in outs))
+        if err:
+            row["error"] = err
+        row["mean"], row["se"] = mean_se(vals)
+        cpt = [o.get("_summary", {}).get("changes_per_100_ticks") for o in outs]
+        cpt = [c for c in cpt if c is not None]
+        if cpt:
+            row["changes_per_100_ticks"] = float(np.mean(cpt))
+            row["changes_per_100_ticks_max"] = float(np.max(cpt))
+        own = "static_stationary" if label.endswith("@stationary") else "static_hindsight"
+        for refname, rv in (("hindsight", ref_vals), ("own", metric_of(own)[0])):
+            if rv is None:
+                continue
+            d = [(m - r) / abs(r) if (math.isfinite(m) and math.isfinite(r) and r != 0) else math.nan
+                 for m, r in zip(vals, rv)]
+            row[f"rel_{refname}"], row[f"rel_{refname}_se"] = mean_se(d)
+            row[f"better_{refname}"] = int(sum(
+                1 for m, r in zip(vals, rv) if math.isfinite(m) and math.isfinite(r) and _better(m, r, hib)))
+            row["n"] = len(seeds)
+        table[label] = row
+    return table
+
+
+def correlations(task: Task, plan_t: dict, results: dict, seeds: list[int]) -> dict:
+    """Mean ± se over seeds of Pearson(proxy, true drift) per schedule label."""
+    out = {}
+    for label in plan_t:
+        if label.startswith("static"):
+            continue
+        per: dict[str, list] = {}
+        for s in seeds:
+            k = plan_t[label].get(s)
+            summ = results.get(k, {}).get("_summary", {}) if k else {}
+            for name, v in (summ.get("corr") or {}).items():
+                per.setdefault(name, []).append(v)
+        if per:
+            out[label] = {name: mean_se(v) for name, v in per.items()}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# targets
+# --------------------------------------------------------------------------------------------
+
+
+def improvement(rel: float, hib: bool) -> float:
+    """Relative improvement (positive = better) from a relative difference (m − ref)/|ref|."""
+    return rel if hib else -rel
+
+
+def targets(tasks: dict, tables: dict, cfg: dict, results: dict) -> dict:
+    tc = cfg["targets"]
+    out = {}
+    drifting = [n for n, t in tasks.items() if not t.control and n in tables]
+    controls = [n for n, t in tasks.items() if t.control and n in tables]
+    for m in cfg["schedule_methods"]:
+        res: dict[str, Any] = {}
+        # (a) stationary controls
+        cells, verdicts = {}, []
+        for n in controls:
+            row = tables[n].get(f"{m}@hindsight", {})
+            if "na" in row or "rel_own" not in row:
+                cells[n] = row.get("na", "n/a")
+                continue
+            rel = row["rel_own"]
+            cpt = row.get("changes_per_100_ticks")
+            ok = abs(rel) <= tc["stationary_tolerance"] and (cpt is not None and cpt <= tc["max_changes_per_100_ticks"])
+            cells[n] = {"rel": rel, "rel_se": row.get("rel_own_se"), "changes_per_100_ticks": cpt, "pass": ok}
+            verdicts.append(ok)
+        res["a"] = {"cells": cells, "verdict": _verdict(verdicts)}
+        # (b) recovery from the stationary-tuned base
+        cells, verdicts = {}, []
+        for n in drifting:
+            t = tables[n]
+            pol, hs, st = t.get(f"{m}@stationary", {}), t.get("static_hindsight", {}), t.get("static_stationary", {})
+            if any("na" in r or "mean" not in r for r in (pol, hs, st)):
+                cells[n] = next((r["na"] for r in (pol, hs, st) if "na" in r), "n/a")
+                continue
+            gap = st["mean"] - hs["mean"]
+            if not math.isfinite(gap) or abs(gap) < tc["min_gap_for_recovery"] * abs(hs["mean"]):
+                cells[n] = {"gap_rel": gap / abs(hs["mean"]) if hs["mean"] else math.nan,
+                            "note": "no gap (stationary-tuned base = or ≈ hindsight base)", "pass": None}
+                continue
+            rec = (st["mean"] - pol["mean"]) / gap
+            ok = math.isfinite(rec) and rec >= tc["recover_fraction"]
+            cells[n] = {"recovered": rec, "gap_rel": gap / abs(hs["mean"]), "pass": ok}
+            verdicts.append(ok)
+        res["b"] = {"cells": cells, "verdict": _verdict(verdicts)}
+        # (c) from the hindsight-tuned base
+        cells, verdicts, n_better = {}, [], 0
+        for n in drifting:
+            row = tables[n].get(f"{m}@hindsight", {})
+            if "na" in row or "rel_hindsight" not in row:
+                cells[n] = row.get("na", "n/a")
+                continue
+            imp = improvement(row["rel_hindsight"], tasks[n].higher_is_better)
+            not_worse = math.isfinite(imp) and imp >= -tc["max_worse"]
+            better = math.isfinite(imp) and imp >= tc["min_better"]
+            n_better += better
+            cells[n] = {"improvement": imp, "se": row.get("rel_hindsight_se"), "not_worse": not_worse, "better": better}
+            verdicts.append(not_worse)
+        v = _verdict(verdicts)
+        if v == "PASS" and n_better < tc["min_better_tasks"]:
+            v = "MISS"
+        res["c"] = {"cells": cells, "n_better": n_better, "verdict": v}
+        # (d) divergence
+        div, runs, errors = 0, 0, 0
+        for n in tables:
+            for label, row in tables[n].items():
+                if label.startswith(m + "@") and "per_seed" in row:
+                    div += row.get("diverged", 0)
+                    errors += row.get("errors", 0)
+                    runs += len(row["per_seed"])
+        res["d"] = {"diverged": div, "runs": runs, "errors": errors,
+                    "verdict": ("n/a" if runs == 0 else ("PASS" if div == 0 else "MISS"))}
+        out[m] = res
+    # (d) for the static learners too (a diverging baseline would make every comparison moot)
+    div = sum(tables[n][lab].get("diverged", 0) for n in tables for lab in tables[n] if lab.startswith("static"))
+    out["_static_diverged"] = div
+    return out
+
+
+def _verdict(vs: list) -> str:
+    if not vs:
+        return "n/a"
+    return "PASS" if all(vs) else "MISS"
