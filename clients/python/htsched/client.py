@@ -839,6 +839,7 @@ class Session:
         chunk_lines: int = 256,
         *,
         flush_interval: float = 0.25,
+        on_invalid: str = "raise",
     ) -> Dict[str, Any]:
         """Stream transitions as one NDJSON request body (chunked transfer encoding).
 
@@ -848,10 +849,15 @@ class Session:
         the schedule and its SSE stream are current while the body still streams. The
         iterable is consumed lazily: a generator fed by the training loop works.
 
+        A line may carry its own ``snapshot`` (as in :meth:`post_transitions`; needs a server
+        that knows the field).
+
         Args:
             chunk_lines: lines written per HTTP chunk.
             flush_interval: also write a chunk when this many seconds passed since the last
                 one (checked as items arrive), so a slow producer is not held back.
+            on_invalid: for a line's snapshot the server would refuse: ``"raise"`` or
+                ``"skip"`` (warn and send the line without it), as in :meth:`post_transitions`.
 
         Returns:
             ``{accepted, step, ticks, updates, holds, lines, schedule}``.
@@ -860,16 +866,29 @@ class Session:
             HtschedError subclass of the first bad line's status; ``e.line``,
             ``e.applied_lines`` and ``e.applied_transitions`` say where it stopped (the lines
             before it stay applied; resume after them).
+            InvalidInput: an item with a non-finite value (or a bad snapshot with
+            ``on_invalid="raise"``); the stream ends there, the lines sent before it stay applied.
             ConnectionFailed: a stream is never resent, only the connection itself is retried;
             after a drop, ``detail()["transitions_total"]`` tells what was applied.
         """
+        _check_on_invalid(on_invalid)
         chunk_lines = max(1, int(chunk_lines))
+
+        def line(item: Mapping[str, Any]) -> bytes:
+            fields = dict(item)
+            snapshot = fields.pop("snapshot", None)
+            obj = _encode.line_object(fields)
+            if snapshot is not None:
+                encoded = self._snapshot_field(snapshot, on_invalid)
+                if encoded is not None:
+                    obj["snapshot"] = encoded
+            return _encode.dumps(obj) + b"\n"
 
         def chunks() -> Iterator[bytes]:
             pending: List[bytes] = []
             last = time.monotonic()
             for item in items:
-                pending.append(_encode.dumps(_encode.line_object(dict(item))) + b"\n")
+                pending.append(line(item))
                 now = time.monotonic()
                 if len(pending) >= chunk_lines or now - last >= flush_interval:
                     yield b"".join(pending)

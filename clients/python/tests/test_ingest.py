@@ -288,3 +288,32 @@ def test_posting_from_a_second_thread_is_safe(client, new_session):
         th.join()
     assert not errors
     assert s.detail()["transitions_total"] == 15
+
+
+def test_a_stream_line_can_carry_a_snapshot(fake_server):
+    srv = fake_server([(200, {}, {"accepted": 2, "lines": 2})])
+    s = htsched.Client(srv.url).session("x")
+    with pytest.warns(UserWarning, match="snapshot"):
+        s.stream_transitions(
+            [
+                {"s": 0, "a": 0, "r": 1.0, "s_next": 1, "snapshot": {"q": np.array([[1.0, 0.5]])}},
+                {"s": 1, "a": 0, "r": 1.0, "s_next": 0, "snapshot": {"q": [[np.nan, 0.5]]}},
+            ],
+            on_invalid="skip",
+        )
+    lines = [json.loads(line) for line in srv.requests[0][3].decode().splitlines()]
+    assert lines[0]["snapshot"] == {"q": [[1.0, 0.5]]}
+    assert "snapshot" not in lines[1] and lines[1]["s"] == 1
+
+
+def test_a_stream_line_snapshot_on_the_real_server(new_session):
+    s = new_session()
+    items = [{"s": i % 3, "a": 0, "r": 0.0, "s_next": 0} for i in range(14)]
+    items.append({"s": 0, "a": 0, "r": 0.0, "s_next": 0, "snapshot": {"q": Q}})
+    try:
+        out = s.stream_transitions(items)
+    except htsched.Unprocessable as e:
+        skip_if_unknown_field(e, "snapshot")
+        raise
+    assert out["accepted"] == 15
+    assert s.detail()["snapshots_total"] == 1
