@@ -255,8 +255,8 @@ def snapshot_problem(
         else:
             arr = arr.astype(np.float64, copy=False)
             if not np.all(np.isfinite(arr)):
-                bad = np.argwhere(~np.isfinite(arr))
-                index = tuple(int(i) for i in bad[0]) if len(bad) else ()
+                where = np.argwhere(~np.isfinite(arr))
+                index = tuple(int(i) for i in where[0]) if len(where) else ()
                 return (
                     f"non-finite weight {arr[index]!r}",
                     _index_path(prefix + "weights", index),

@@ -284,7 +284,9 @@ class Transport:
                     self._pause(attempt, None)
                     attempt += 1
                     continue
-                raise self._connection_failed(exc, phase, method, target, timed_out, attempt)
+                raise self._connection_failed(
+                    exc, phase, method, target, timed_out, attempt
+                ) from exc
             if resp.will_close or resp.status >= 400:
                 # A refusal may come before the body was read; the server then closes the
                 # connection a moment later, so it is not reused.
@@ -492,7 +494,9 @@ class Transport:
                     self._pause(attempt, None)
                     attempt += 1
                     continue
-                raise self._connection_failed(exc, phase, "GET", target, timed_out, attempt)
+                raise self._connection_failed(
+                    exc, phase, "GET", target, timed_out, attempt
+                ) from exc
             if resp.status >= 400:
                 data = resp.read()
                 conn.close()

@@ -778,7 +778,8 @@ class Session:
             prefix="snapshot.",
         )
         if problem is not None:
-            return self._invalid_snapshot(problem, field, on_invalid, "the batch is sent without it")
+            self._invalid_snapshot(problem, field, on_invalid, "the batch is sent without it")
+            return None
         encoded.update(snapshot)  # other fields are passed through as they are
         return encoded
 

@@ -276,7 +276,7 @@ def test_posting_from_a_second_thread_is_safe(client, new_session):
 
     def post(offset):
         try:
-            for k in range(5):
+            for _ in range(5):
                 client.session(s.id).post_transitions(s=[offset], a=[0], r=[0.0], s_next=[0])
         except Exception as exc:  # pragma: no cover - reported below
             errors.append(exc)
