@@ -143,3 +143,20 @@ def test_a_bad_example_query_is_a_400(client):
     with pytest.raises(htsched.BadRequest) as info:
         client.ring_example("sideways")
     assert info.value.field == "regime"
+
+
+@pytest.mark.parametrize(
+    "env",
+    [
+        {"HTSCHED_LOG__JSON": "true"},  # the address is read from a JSON log line
+        {"RUST_LOG": "warn"},  # no listening line at all: the address comes from /proc
+    ],
+    ids=["json-log", "quiet-log"],
+)
+def test_the_address_is_found_whatever_the_log_format(env):
+    if "RUST_LOG" in env and not os.path.isdir("/proc/self/fd"):
+        pytest.skip("needs /proc (Linux) when the log hides the listening line")
+    with ServerProcess(binary=find_binary(), env=env) as srv:
+        assert srv.client().healthz()["status"] == "ok"
+        if "RUST_LOG" in env:
+            assert "htsched listening" not in srv.log_text()
