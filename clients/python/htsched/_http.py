@@ -267,6 +267,7 @@ class Transport:
                     resp = self._response_after_send_error(conn)
                     if resp is None:
                         raise
+                    phase = _Phase.RESPONSE  # an answer came: the request is not resent
                 else:
                     phase = _Phase.RESPONSE
                     resp = conn.getresponse()

@@ -160,3 +160,36 @@ def test_the_address_is_found_whatever_the_log_format(env):
         assert srv.client().healthz()["status"] == "ok"
         if "RUST_LOG" in env:
             assert "htsched listening" not in srv.log_text()
+
+
+def test_an_early_refusal_of_a_large_body_is_read_not_lost(small_server):
+    # 10 MB: more than the socket buffers hold, so the server answers 413 while the client is
+    # still writing; the client reads that answer instead of failing with a broken pipe.
+    c = small_server.client(retries=0)
+    s = c.create_session()
+    try:
+        n = 1_000_000
+        with pytest.raises(htsched.PayloadTooLarge) as info:
+            s.post_transitions(s=np.zeros(n, int), a=np.zeros(n, int), r=np.zeros(n), s_next=np.zeros(n, int))
+        assert info.value.code == "body_too_large"
+    finally:
+        s.delete()
+
+
+def test_a_stream_stops_sending_at_its_first_bad_line(small_server):
+    c = small_server.client(retries=0)
+    s = c.create_session()
+    produced = []
+
+    def items():
+        for i in range(2_000_000):
+            produced.append(i)
+            yield {"s": 0, "a": 0, "r": "bad" if i == 10 else 0.0, "s_next": 0}
+
+    try:
+        with pytest.raises(htsched.Unprocessable) as info:
+            s.stream_transitions(items(), chunk_lines=100)
+        assert info.value.line == 11 and info.value.applied_lines == 10
+        assert len(produced) < 200_000  # the client noticed the answer and stopped
+    finally:
+        s.delete()
