@@ -784,11 +784,18 @@ class Session:
         return encoded
 
     def _invalid_snapshot(
-        self, problem: str, field: Optional[str], on_invalid: str, consequence: str
+        self,
+        problem: str,
+        field: Optional[str],
+        on_invalid: str,
+        consequence: str,
+        stacklevel: int = 4,
     ) -> None:
         message = f"Q snapshot refused at `{field}`: {problem}"
         if on_invalid == "skip":
-            warnings.warn(f"htsched session {self.id}: {message}; {consequence}", stacklevel=4)
+            warnings.warn(
+                f"htsched session {self.id}: {message}; {consequence}", stacklevel=stacklevel
+            )
             return None
         raise InvalidInput(
             message + " (the server refuses it with 422; refused by the client, nothing was sent;"
@@ -826,7 +833,7 @@ class Session:
         _check_on_invalid(on_invalid)
         problem, field, encoded = _encode.snapshot_problem(q, candidates, weights)
         if problem is not None:
-            self._invalid_snapshot(problem, field, on_invalid, "nothing is sent")
+            self._invalid_snapshot(problem, field, on_invalid, "nothing is sent", stacklevel=3)
             return None
         body: Dict[str, Any] = {}
         if t is not None:
