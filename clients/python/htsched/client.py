@@ -601,6 +601,8 @@ def _column_name(flat: str) -> str:
         return flat[len("proxies_smoothed_") :]
     if flat.startswith("proxies_raw_"):
         return "raw_" + flat[len("proxies_raw_") :]
+    if flat.startswith("proxies_"):  # another proxy group (e.g. a newer server's `drift`)
+        return flat[len("proxies_") :]
     if flat.startswith("multipliers_"):
         return "multiplier_" + flat[len("multipliers_") :]
     return flat
@@ -619,7 +621,7 @@ def history_to_arrays(entries: Sequence[Mapping[str, Any]]) -> Dict[str, np.ndar
     arrays: Dict[str, np.ndarray] = {}
     for name in names:
         values = [row.get(name) for row in rows]
-        if name in _BOOL_FIELDS:
+        if name in _BOOL_FIELDS or (values and all(isinstance(v, bool) for v in values)):
             arrays[name] = np.array([bool(v) for v in values], dtype=bool)
         elif name in _INT_FIELDS and all(isinstance(v, int) for v in values):
             arrays[name] = np.array(values, dtype=np.int64)
@@ -1032,7 +1034,8 @@ class Session:
         ``applied``, ``warming_up`` (bool); ``eta``, ``nu``, ``lambda``,
         ``multiplier_{eta,nu,lambda}``, the smoothed proxies ``pl``, ``curv``, ``kink``, the raw
         ones ``raw_{dr,dp,pl,curv,gap,kink}``, ``geometric_load`` and ``gap_age`` (float64, NaN
-        where the server sent null); ``regime`` (str); plus any other numeric field a newer
-        server adds (float64, flattened as ``parent_child``).
+        where the server sent null); ``regime`` (str); plus any other numeric or boolean field
+        a newer server adds, flattened as ``parent_child`` (another proxy group ``proxies.g.x``
+        as ``g_x``).
         """
         return history_to_arrays(self.history())

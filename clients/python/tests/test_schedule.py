@@ -149,3 +149,26 @@ def test_history_csv_has_the_documented_header(new_session):
     lines = s.history_csv().splitlines()
     assert lines[0].startswith("tick,applied,version,step,next_tick,eta")
     assert len(lines) == 3
+
+
+def test_history_arrays_take_in_fields_a_newer_server_adds():
+    from htsched.client import history_to_arrays
+
+    entry = {
+        "tick": 10, "applied": True, "version": 1, "step": 10, "next_tick": 20, "eta": 1.0,
+        "nu": 1.0, "lambda": 1.0, "depth": 8, "budget": 64,
+        "multipliers": {"eta": 1.0, "nu": 1.0, "lambda": 1.0},
+        "proxies": {
+            "raw": {"dr": None, "dp": None, "pl": None, "curv": None, "gap": 0.5, "kink": 0.0},
+            "smoothed": {"pl": 0.0, "curv": 0.0, "kink": 0.0},
+            "drift": {"signal": 0.25, "active": False, "label": "x"},
+        },
+        "geometric_load": 0.0, "regime": "stationary", "warming_up": False, "gap_age": 3,
+    }
+    arrays = history_to_arrays([entry, dict(entry, tick=20)])
+    assert arrays["tick"].tolist() == [10, 20]
+    assert arrays["drift_signal"].tolist() == [0.25, 0.25]
+    assert arrays["drift_active"].dtype == bool
+    assert "drift_label" not in arrays
+    assert arrays["raw_gap"].tolist() == [0.5, 0.5] and arrays["gap_age"].tolist() == [3.0, 3.0]
+    assert np.isnan(arrays["raw_pl"]).all()
