@@ -163,3 +163,15 @@ def test_metrics_carry_the_sessions_series(client, new_session):
 
 def test_small_config_is_the_briefs(new_session):
     assert new_session().config["min_samples"] == SMALL_CONFIG["min_samples"]
+
+
+def test_resending_an_applied_batch_with_explicit_steps_is_refused(new_session):
+    # The recovery the docs give after a ConnectionFailed(sent=True): resend with the same `t`.
+    s = new_session()
+    steps = np.arange(1, 11)
+    batch = dict(t=steps, s=steps % 3, a=steps % 2, r=np.zeros(10), s_next=(steps + 1) % 3)
+    s.post_transitions(**batch)
+    with pytest.raises(htsched.Conflict) as info:
+        s.post_transitions(**batch)
+    assert info.value.code == "step_conflict" and info.value.field == "t[0]"
+    assert s.detail()["transitions_total"] == 10
