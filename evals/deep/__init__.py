@@ -74,10 +74,19 @@ _UPDATE_EVERY = 250  # transitions per POST (two per tick at h = 500)
 
 
 def tune_grid(task: str) -> list[dict]:
-    """Base configs for the static learner: Adam's lr × the Polyak rate ν."""
+    """Base configs for the static learner: Adam's lr at the Polyak rate ν = 5e-3.
+
+    Three points keep the harness' tuning affordable (a full run is ~30–40 s of one core);
+    ``tune_grid_wide`` adds ν = 2e-2.
+    """
     if task not in TASKS:
         raise KeyError(f"unknown deep task {task!r}; known: {sorted(TASKS)}")
-    return [{"lr": lr, "nu": nu} for lr in (3e-4, 1e-3, 3e-3) for nu in (5e-3, 2e-2)]
+    return [{"lr": lr, "nu": 5e-3} for lr in (3e-4, 1e-3, 3e-3)]
+
+
+def tune_grid_wide(task: str) -> list[dict]:
+    """lr × ν ∈ {5e-3, 2e-2}: six points."""
+    return [dict(b, nu=nu) for b in tune_grid(task) for nu in (5e-3, 2e-2)]
 
 
 def _base_values(task: str, base: dict) -> tuple[float, float, float]:

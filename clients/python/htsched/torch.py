@@ -422,11 +422,15 @@ class HTScheduler:
         self.multipliers = mult
         self.version = sched.get("version")
         self._apply_values()
-        self.trace["step"].append(self.t)
-        self.trace["version"].append(self.version if self.version is not None else -1)
-        self.trace["eta_mult"].append(mult["eta"])
-        self.trace["nu_mult"].append(mult["nu"])
-        self.trace["lambda_mult"].append(mult["lambda"])
+        tr = self.trace
+        if tr["step"] and tr["step"][-1] == self.t:  # batch + snapshot at one step: one row
+            for k in tr:
+                tr[k].pop()
+        tr["step"].append(self.t)
+        tr["version"].append(self.version if self.version is not None else -1)
+        tr["eta_mult"].append(mult["eta"])
+        tr["nu_mult"].append(mult["nu"])
+        tr["lambda_mult"].append(mult["lambda"])
 
     def _apply_values(self) -> None:
         s = self.schedule
