@@ -72,6 +72,13 @@ class DeepTask(Task):
         self.cfg["session_overrides"].update(_spec_get(spec, "session_overrides", {}) or {})
         self.grid = [dict(g) for g in deep.tune_grid(name)]
         self.control = bool(_spec_get(spec, "control", False))
+        self.seeds = None
+        if quick:  # a smoke test: fewer deep runs (config "quick_deep")
+            qd = cfg.get("quick_deep", {})
+            self.seeds = {"tuning": qd.get("tuning"), "test": qd.get("test")}
+            if qd.get("grid_max") and len(self.grid) > qd["grid_max"]:
+                idx = np.linspace(0, len(self.grid) - 1, qd["grid_max"]).round().astype(int)
+                self.grid = [self.grid[i] for i in sorted(set(idx.tolist()))]
         self._fn = deep.run_episode_task
         try:
             self._takes_drifting = "drifting" in inspect.signature(self._fn).parameters
@@ -84,10 +91,39 @@ class DeepTask(Task):
             kwargs["drifting"] = bool(drifting and not self.control)
         elif not drifting and not self.control:
             raise service.NotAvailable("n/a (deep task has no stationary variant)")
-        out = dict(self._fn(self.name, method_cfg, base, seed, server_url, self.quick, **kwargs))
+        try:
+            out = dict(self._fn(self.name, method_cfg, base, seed, server_url, self.quick, **kwargs))
+        except Exception as e:  # a config the server refuses is "n/a", as for the tabular tasks
+            if getattr(e, "status", None) in (400, 422) and method_cfg is not None:
+                raise service.NotAvailable(service._reason(e)) from e
+            raise
         out.setdefault("metric", out.get("area", math.nan))
         out.setdefault("diverged", False)
+        if out.get("episode_end_step") is not None:
+            out.setdefault("curve_x", out["episode_end_step"])
+        # per-tick true drift from the drift trace (|speed| of the drift coordinate, and z)
+        tr = out.get("drift_trace")
+        if isinstance(tr, dict) and tr.get("step"):
+            out["true_drift_episode"] = out.get("true_drift")
+            td = {"tick": tr["step"]}
+            if tr.get("speed") is not None:
+                td["speed"] = [abs(float(v)) for v in tr["speed"]]
+            if tr.get("z") is not None:
+                td["z"] = [float(v) for v in tr["z"]]
+            out["true_drift"] = td
+        out["history"] = normalise_history(out.get("history"))
         return out
+
+
+def normalise_history(h):
+    """Accept the client's `history_arrays` names (pl, curv, kink smoothed) as well as ours."""
+    if not isinstance(h, dict) or not h.get("tick"):
+        return h if isinstance(h, dict) and h.get("tick") else None
+    h = dict(h)
+    for p in ("pl", "curv", "kink"):
+        if "smoothed_" + p not in h and p in h:
+            h["smoothed_" + p] = h[p]
+    return h
 
 
 def _spec_get(spec, key, default=None):
@@ -192,12 +228,18 @@ def run_jobs(keys: list[str], pool, log, label: str) -> dict[str, dict]:
 # --------------------------------------------------------------------------------------------
 
 
+def task_seeds(task: Task, seeds: list[int], which: str) -> list[int]:
+    """The task's own seeds when it has an override (quick deep runs), else the common ones."""
+    own = getattr(task, "seeds", None) or {}
+    return list(own.get(which) or seeds)
+
+
 def tuning_keys(tasks: dict[str, Task], seeds: list[int]) -> list[str]:
     keys = []
     for name, task in tasks.items():
         modes = [False] if task.control else [True, False]
         for g in task.grid:
-            for s in seeds:
+            for s in task_seeds(task, seeds, "tuning"):
                 for drifting in modes:
                     keys.append(job_key(name, STATIC, g, s, drifting))
     return keys
@@ -205,6 +247,7 @@ def tuning_keys(tasks: dict[str, Task], seeds: list[int]) -> list[str]:
 
 def choose(task: Task, res: dict, seeds: list[int], drifting: bool):
     """Best grid point on the tuning seeds (mean metric; a diverged/failed run counts as worst)."""
+    seeds = task_seeds(task, seeds, "tuning")
     rows = []
     for g in task.grid:
         vals = []
@@ -252,7 +295,7 @@ def test_plan(tasks, bases: dict, cfg: dict, seeds: list[int]):
         plan[name] = {}
         for label, (method, base) in labels.items():
             plan[name][label] = {}
-            for s in seeds:
+            for s in task_seeds(task, seeds, "test"):
                 if base is None:
                     plan[name][label][s] = None
                     continue
@@ -346,6 +389,7 @@ def compare(task: Task, plan_t: dict, results: dict, seeds: list[int]) -> dict:
     """Per label: metric mean ± se, paired relative difference vs static_hindsight and vs the
     static learner with the same base (± se), seeds better, divergences, changes/100 ticks."""
     hib = task.higher_is_better
+    seeds = task_seeds(task, seeds, "test")
 
     def metric_of(label):
         vals, na, err = [], None, None
@@ -401,6 +445,7 @@ def compare(task: Task, plan_t: dict, results: dict, seeds: list[int]) -> dict:
 
 def correlations(task: Task, plan_t: dict, results: dict, seeds: list[int]) -> dict:
     """Mean ± se over seeds of Pearson(proxy, true drift) per schedule label."""
+    seeds = task_seeds(task, seeds, "test")
     out = {}
     for label in plan_t:
         if label.startswith("static"):
@@ -488,7 +533,7 @@ def targets(tasks: dict, tables: dict, cfg: dict, results: dict) -> dict:
                 if label.startswith(m + "@") and "per_seed" in row:
                     div += row.get("diverged", 0)
                     errors += row.get("errors", 0)
-                    runs += len(row["per_seed"])
+                    runs += len(row["per_seed"]) - row.get("errors", 0)
         res["d"] = {"diverged": div, "runs": runs, "errors": errors,
                     "verdict": ("n/a" if runs == 0 else ("PASS" if div == 0 else "MISS"))}
         out[m] = res

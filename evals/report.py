@@ -257,10 +257,35 @@ def figures(doc: dict, tasks: dict, out_dir: pathlib.Path) -> list:
     import matplotlib.pyplot as plt
 
     made = []
+    for name in doc["plan"]:
+        try:
+            made += _figure(doc, name, out_dir, plt)
+        except Exception as e:  # noqa: BLE001 - a broken figure must not lose the report
+            print(f"figure {name} failed: {type(e).__name__}: {e}")
+            plt.close("all")
+    return made
+
+
+_COLORS: dict = {}
+_FIXED = {"static_hindsight": "#1f77b4", "static_stationary": "#ff7f0e", "paper": "#2ca02c",
+          "robust": "#9467bd", "tracking": "#d62728"}
+
+
+def _color(label, colors, palette):
+    key = label.split("@")[0]
+    if label in _FIXED:
+        return _FIXED[label]
+    if key in _FIXED:
+        return _FIXED[key]
+    return colors.setdefault(key, palette[(len(colors) + 5) % len(palette)])
+
+
+def _figure(doc, name, out_dir, plt):
+    made = []
     seed = doc["representative_seed"]
-    colors = {}
+    colors = _COLORS
     palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for name, plan in doc["plan"].items():
+    for name, plan in [(name, doc["plan"][name])]:
         tk = doc["tasks"][name]
         runs = {lab: doc["runs"].get(keys.get(seed) or keys.get(str(seed)) or "") for lab, keys in plan.items()}
         runs = {lab: r for lab, r in runs.items() if r and "curve" in r}
@@ -269,7 +294,7 @@ def figures(doc: dict, tasks: dict, out_dir: pathlib.Path) -> list:
         fig, axes = plt.subplots(3, 1, figsize=(11, 10), sharex=True)
         ax0, ax1, ax2 = axes
         for i, (lab, r) in enumerate(runs.items()):
-            col = colors.setdefault(lab, palette[len(colors) % len(palette)])
+            col = _color(lab, colors, palette)
             ls = "--" if lab.endswith("@stationary") or lab == "static_stationary" else "-"
             x = np.asarray(r.get("curve_x") or np.arange(len(r["curve"])), float)
             y = np.asarray([np.nan if v is None else v for v in r["curve"]], float)
@@ -296,20 +321,24 @@ def figures(doc: dict, tasks: dict, out_dir: pathlib.Path) -> list:
         ylab = {"regret": "dynamic regret per step\n(mean_s V* − V^π, exact DP)", "area": "episode return (smoothed)"}
         ax0.set_ylabel(ylab.get(tk["metric"], tk["metric"]))
         ax0.set_title(f"{name} — test seed {seed}{' (stationary control)' if tk['control'] else ''}")
-        ax0.legend(fontsize=7, ncol=3, loc="upper left")
+        ax0.legend(fontsize=7, ncol=4, loc="best", framealpha=0.6)
         ax0.grid(alpha=0.3)
         if tk["group"] == "planning":
             ax1.set_ylabel("lookahead depth D applied\n(B rescaled to equal compute)")
         else:
             ax1.set_ylabel("η (schedule / static)")
             ax1.set_yscale("log")
-        ax1.legend(fontsize=7, ncol=3, loc="upper left")
+        ax1.legend(fontsize=7, ncol=4, loc="best", framealpha=0.6)
         ax1.grid(alpha=0.3, which="both")
         # true drift and the smoothed PL proxies
         any_r = next(iter(runs.values()))
         td = any_r.get("true_drift")
         if isinstance(td, dict) and td.get("tick"):
-            ax2.plot(td["tick"], td.get("q", []), color="k", lw=1.5, label="true drift ‖Q*_t − Q*_{t−h}‖∞")
+            name_td = next((k for k in ("q", "speed", "drift", "tau", "z") if td.get(k)), None)
+            if name_td is not None and len(td[name_td]) == len(td["tick"]):
+                lab_td = {"q": "true drift ‖Q*_t − Q*_{t−h}‖∞", "speed": "true drift speed |dz/dt|"}.get(
+                    name_td, f"true drift ({name_td})")
+                ax2.plot(td["tick"], td[name_td], color="k", lw=1.5, label=lab_td)
         elif isinstance(td, list):
             ax2.plot(np.arange(len(td)), td, color="k", lw=1.5, label="true drift")
         ax2.set_ylabel("true drift per tick")
@@ -318,12 +347,12 @@ def figures(doc: dict, tasks: dict, out_dir: pathlib.Path) -> list:
         for lab, r in runs.items():
             h = r.get("history")
             if lab.endswith("@hindsight") and isinstance(h, dict) and h.get("tick"):
-                axr.plot(h["tick"], h.get("smoothed_pl", []), color=colors[lab], lw=1, alpha=0.8,
+                axr.plot(h["tick"], h.get("smoothed_pl", []), color=_color(lab, colors, palette), lw=1, alpha=0.8,
                          label=f"{lab.split('@')[0]} smoothed PL")
         axr.set_ylabel("smoothed PL proxy (service)")
         h1, l1 = ax2.get_legend_handles_labels()
         h2, l2 = axr.get_legend_handles_labels()
-        ax2.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper left")
+        ax2.legend(h1 + h2, l1 + l2, fontsize=7, loc="best", framealpha=0.6)
         ax2.grid(alpha=0.3)
         fig.tight_layout()
         path = out_dir / f"{name}.png"
@@ -331,3 +360,21 @@ def figures(doc: dict, tasks: dict, out_dir: pathlib.Path) -> list:
         plt.close(fig)
         made.append(path)
     return made
+
+
+def main(argv=None) -> int:
+    """Re-render report.md and the figures from a results.json: python -m evals.report DIR."""
+    import json
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    out_dir = pathlib.Path(args[0] if args else "evals/results")
+    doc = json.loads((out_dir / "results.json").read_text())
+    (out_dir / "report.md").write_text(markdown(doc, None))
+    figs = figures(doc, None, out_dir)
+    print(f"wrote {out_dir}/report.md and {len(figs)} figures")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -58,7 +58,7 @@ def start_server(log):
 def _slim(out: dict, keep_curves: bool) -> dict:
     s = harness.run_summary(out)
     if keep_curves:
-        for k in ("curve", "curve_x", "history", "true_drift", "eta_applied", "tracking_error",
+        for k in ("session_config", "curve", "curve_x", "history", "true_drift", "eta_applied", "tracking_error",
                   "regret_curve", "depth_applied", "budget_applied"):
             if k in out and out[k] is not None:
                 s[k] = report.compact(out[k])
@@ -137,6 +137,15 @@ def main(argv=None) -> int:
         log(f"test: {len(keys)} runs")
         raw = harness.run_jobs(keys, pool, log, "test")
         timings["test_s"] = time.time() - t0
+    except KeyboardInterrupt:
+        if pool is not None:
+            pool.terminate()
+            pool = None
+        if srv is not None:
+            srv.stop()
+            srv = None
+        log("interrupted")
+        return 130
     finally:
         if pool is not None:
             pool.close()
