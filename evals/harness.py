@@ -72,10 +72,11 @@ class DeepTask(Task):
         self.cfg["session_overrides"].update(_spec_get(spec, "session_overrides", {}) or {})
         self.grid = [dict(g) for g in deep.tune_grid(name)]
         self.control = bool(_spec_get(spec, "control", False))
-        self.seeds = None
-        if quick:  # a smoke test: fewer deep runs (config "quick_deep")
-            qd = cfg.get("quick_deep", {})
-            self.seeds = {"tuning": qd.get("tuning"), "test": qd.get("test")}
+        # A DQN run costs ~30 s (40k steps): config "full_deep" / "quick_deep" may give the deep
+        # tasks their own (fewer) seeds and a sub-grid so the deep part fits its time budget.
+        qd = cfg.get("quick_deep" if quick else "full_deep", {}) or {}
+        self.seeds = {"tuning": qd.get("tuning"), "test": qd.get("test")}
+        if True:
             if qd.get("grid_max") and len(self.grid) > qd["grid_max"]:
                 idx = np.linspace(0, len(self.grid) - 1, qd["grid_max"]).round().astype(int)
                 self.grid = [self.grid[i] for i in sorted(set(idx.tolist()))]

@@ -109,9 +109,16 @@ def markdown(doc: dict, tasks: dict) -> str:
         L.append(f"metric: {tk['metric']} ({'higher' if tk['higher_is_better'] else 'lower'} is better)\n")
         L.append("| method | metric | vs static_hindsight | better | vs static of same base | better | changes/100 ticks | diverged |")
         L.append("|---|---|---|---|---|---|---|---|")
+        notes = []
         for label, row in table.items():
             if "na" in row:
-                L.append(f"| {label} | {row['na']} | | | | | | |")
+                short = row["na"].split(":")[0]
+                if row["na"] != short and row["na"] not in notes:
+                    notes.append(row["na"])
+                L.append(f"| {label} | {short} | | | | | | |")
+                continue
+            if label == "static_hindsight":
+                L.append(f"| {label} | {fmt(row.get('mean'), row.get('se'), digits=4)} | reference | | reference | | — | {row.get('diverged', 0)} |")
                 continue
             n = row.get("n", len(row.get("per_seed", [])))
             err = f" ({row['errors']} failed: {row.get('error', '')[:80]})" if row.get("errors") else ""
@@ -123,6 +130,10 @@ def markdown(doc: dict, tasks: dict) -> str:
                 f"| {row.get('better_own', '—')}/{n} "
                 f"| {fmt(row.get('changes_per_100_ticks'), digits=3)} | {row.get('diverged', 0)} |")
         L.append("")
+        for nt in notes:
+            L.append(f"- server: {nt}")
+        if notes:
+            L.append("")
         extra = _extras(doc, name)
         if extra:
             L.append(extra)
@@ -291,8 +302,9 @@ def _figure(doc, name, out_dir, plt):
         runs = {lab: r for lab, r in runs.items() if r and "curve" in r}
         if not runs:
             continue
-        fig, axes = plt.subplots(3, 1, figsize=(11, 10), sharex=True)
-        ax0, ax1, ax2 = axes
+        fig, axes = plt.subplots(4, 1, figsize=(11, 13), sharex=True)
+        ax0, ax1, axn, ax2 = axes
+        planning = tk["group"] == "planning"
         for i, (lab, r) in enumerate(runs.items()):
             col = _color(lab, colors, palette)
             ls = "--" if lab.endswith("@stationary") or lab == "static_stationary" else "-"
@@ -303,33 +315,39 @@ def _figure(doc, name, out_dir, plt):
             k = max(1, len(y) // 60) if tk["group"] in ("cliff", "deep") else 1
             ax0.plot(x, _smooth(y, k), ls, color=col, lw=1.2, label=lab)
             h = r.get("history")
-            if isinstance(h, dict) and h.get("tick"):
-                key = "depth" if tk["group"] == "planning" else "eta"
-                ax1.plot(h["tick"], h.get(key, []), ls, color=col, lw=1.2, label=f"{lab} {key}")
-                if tk["group"] != "planning":
-                    for other, mark in (("nu", ":"), ("lambda", "-.")):
-                        pass  # tabular Q-learning has only η; ν, λ are shown in results.json
+            base = doc["tuning"][name]["stationary" if lab == "static_stationary" else "hindsight"] or {}
+            if planning:
+                d, b = r.get("depth_applied"), r.get("budget_applied")
+                if d and len(d) == len(x):
+                    ax1.step(x, d, ls, where="pre", color=col, lw=1.2, label=f"{lab} D")
+                if b and len(b) == len(x):
+                    axn.step(x, b, ls, where="pre", color=col, lw=1.2, label=f"{lab} B")
+            elif isinstance(h, dict) and h.get("tick"):
+                ax1.plot(h["tick"], h.get("eta", []), ls, color=col, lw=1.2, label=f"{lab} η")
+                if lab.endswith("@hindsight"):
+                    axn.plot(h["tick"], h.get("nu", []), "-", color=col, lw=1.2, label=f"{lab} ν")
+                    axn.plot(h["tick"], h.get("lambda", []), ":", color=col, lw=1.5, label=f"{lab} λ")
             elif lab.startswith("static"):
-                if tk["group"] == "planning":
-                    base = doc["tuning"][name]["hindsight" if lab == "static_hindsight" else "stationary"] or {}
-                    ax1.axhline(base.get("depth", np.nan), color=col, ls=ls, lw=0.8, label=f"{lab} depth")
-                else:
-                    base = doc["tuning"][name]["hindsight" if lab == "static_hindsight" else "stationary"] or {}
-                    v = base.get("eta", base.get("lr"))
-                    if v is not None:
-                        ax1.axhline(v, color=col, ls=ls, lw=0.8, label=f"{lab} η")
+                v = base.get("eta", base.get("lr"))
+                if v is not None:
+                    ax1.axhline(v, color=col, ls=ls, lw=0.8, label=f"{lab} η")
         ylab = {"regret": "dynamic regret per step\n(mean_s V* − V^π, exact DP)", "area": "episode return (smoothed)"}
         ax0.set_ylabel(ylab.get(tk["metric"], tk["metric"]))
         ax0.set_title(f"{name} — test seed {seed}{' (stationary control)' if tk['control'] else ''}")
         ax0.legend(fontsize=7, ncol=4, loc="best", framealpha=0.6)
         ax0.grid(alpha=0.3)
-        if tk["group"] == "planning":
-            ax1.set_ylabel("lookahead depth D applied\n(B rescaled to equal compute)")
+        if planning:
+            ax1.set_ylabel("lookahead depth D applied")
+            axn.set_ylabel("simulations B per decision\n(rescaled: equal total compute)")
         else:
             ax1.set_ylabel("η (schedule / static)")
             ax1.set_yscale("log")
-        ax1.legend(fontsize=7, ncol=4, loc="best", framealpha=0.6)
-        ax1.grid(alpha=0.3, which="both")
+            axn.set_ylabel("ν and λ from the history\n(@hindsight; applied only by\nlearners that have them)")
+            axn.set_yscale("log")
+        for ax in (ax1, axn):
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7, ncol=4, loc="best", framealpha=0.6)
+            ax.grid(alpha=0.3, which="both")
         # true drift and the smoothed PL proxies
         any_r = next(iter(runs.values()))
         td = any_r.get("true_drift")

@@ -200,10 +200,11 @@ def main(argv=None) -> int:
 
 
 def _cost_rank(tasks, key):
-    """Long jobs first, so the two workers finish together (deep, planning, ring, cliff)."""
-    name = json.loads(key)[0]
+    """Long jobs first, so the two workers finish together (deep, planning, ring, cliff); then
+    by task, seed and drift so consecutive runs reuse a worker's cached exact solutions."""
+    name, _method, _base, seed, drifting = json.loads(key)
     group = tasks[name].group if name in tasks else ""
-    return {"deep": 0, "planning": 1, "ring": 2, "cliff": 3}.get(group, 4)
+    return ({"deep": 0, "planning": 1, "ring": 2, "cliff": 3}.get(group, 4), name, seed, drifting)
 
 
 if __name__ == "__main__":

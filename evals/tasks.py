@@ -47,7 +47,7 @@ def _cache_get(key, make):
         return _TRUTH[key]
     val = make()
     _TRUTH[key] = val
-    while len(_TRUTH) > 6:
+    while len(_TRUTH) > 8:
         _TRUTH.popitem(last=False)
     return val
 
