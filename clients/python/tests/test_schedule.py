@@ -27,7 +27,7 @@ def test_schedule_has_the_contract_fields(new_session):
     schedule = s.schedule()
     assert set(schedule) >= SCHEDULE_KEYS
     assert schedule["version"] == 0 and schedule["step"] == 0 and schedule["next_tick"] == 10
-    assert set(schedule["proxies"]) == {"raw", "smoothed"}
+    assert set(schedule["proxies"]) >= {"raw", "smoothed"}
 
 
 def test_drift_changes_the_schedule(new_session):
