@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 import pathlib
 
 import numpy as np
@@ -41,7 +42,7 @@ def compact(v, max_len: int = 600):
         return {k: compact(x, max_len) for k, x in v.items()}
     if isinstance(v, (list, tuple, np.ndarray)):
         arr = list(v)
-        if len(arr) <= max_len or not all(isinstance(x, (int, float, bool)) or x is None for x in arr):
+        if len(arr) <= max_len or not all(isinstance(x, numbers.Number) or x is None for x in arr):
             return arr
         a = np.array([math.nan if x is None else float(x) for x in arr])
         edges = np.linspace(0, len(a), max_len + 1).astype(int)
@@ -153,11 +154,15 @@ def markdown(doc: dict, tasks: dict) -> str:
         if not names:
             continue
         any_corr = True
+        proxies = sorted({k.split("~")[0] for k in names}, key=lambda p: (p.startswith("smoothed"), p))
+        drifts = sorted({k.split("~")[1] for k in names})
+        cols = [(lab, d) for lab in rows for d in drifts]
         L.append(f"**{name}**\n")
-        L.append("| method | " + " | ".join(names) + " |")
-        L.append("|---|" + "---|" * len(names))
-        for lab, v in rows.items():
-            L.append(f"| {lab} | " + " | ".join(fmt(*(v.get(k) or (None, None)), digits=2) for k in names) + " |")
+        L.append("| proxy | " + " | ".join(f"{lab.split('@')[0]} ~ {d}" for lab, d in cols) + " |")
+        L.append("|---|" + "---|" * len(cols))
+        for p in proxies:
+            L.append(f"| {p} | " + " | ".join(
+                fmt(*(rows[lab].get(f"{p}~{d}") or (None, None)), digits=2) for lab, d in cols) + " |")
         L.append("")
     if not any_corr:
         L.append("(no schedule history available)\n")
@@ -220,7 +225,7 @@ def targets_markdown(doc: dict) -> str:
             if isinstance(v, str):
                 parts.append(f"{n}: {v[:40]}")
             elif "recovered" in v:
-                parts.append(f"{n}: {fmt(v['recovered'], pct=True)}")
+                parts.append(f"{n}: {fmt(v['recovered'], pct=True)} of a {fmt(abs(v['gap_rel']), pct=True).lstrip('+')} gap")
             else:
                 parts.append(f"{n}: no gap")
         return f"**{c['verdict']}** " + "; ".join(parts)
@@ -237,6 +242,16 @@ def targets_markdown(doc: dict) -> str:
     def cell_d(c):
         return f"**{c['verdict']}** {c['diverged']}/{c['runs']} diverged" + (f", {c['errors']} failed" if c["errors"] else "")
 
+    def squeeze(f):
+        def g(c):
+            strs = {v.split(":")[0] for v in c["cells"].values() if isinstance(v, str)}
+            if c["cells"] and all(isinstance(v, str) for v in c["cells"].values()) and len(strs) == 1:
+                return f"**{c['verdict']}** {strs.pop()}"
+            c = dict(c, cells={n: (v.split(":")[0] if isinstance(v, str) else v) for n, v in c["cells"].items()})
+            return f(c)
+        return g
+
+    cell_a, cell_b, cell_c = squeeze(cell_a), squeeze(cell_b), squeeze(cell_c)
     rows = [("(a) stationary controls: within ±2% of the base learner, ≤ 1 change/100 ticks", "a", cell_a),
             ("(b) from the stationary-tuned base: recovers ≥ 50% of the gap on every drifting task", "b", cell_b),
             ("(c) from the hindsight-tuned base: never worse by > 5%, better by ≥ 5% on ≥ 2 tasks (improvement, + = better)", "c", cell_c),
@@ -310,9 +325,11 @@ def _figure(doc, name, out_dir, plt):
             ls = "--" if lab.endswith("@stationary") or lab == "static_stationary" else "-"
             x = np.asarray(r.get("curve_x") or np.arange(len(r["curve"])), float)
             y = np.asarray([np.nan if v is None else v for v in r["curve"]], float)
+            if len(x) > len(y) > 0:
+                x = np.asarray(compact(x.tolist(), len(y)), float)
             if len(x) != len(y):
                 x = np.arange(len(y))
-            k = max(1, len(y) // 60) if tk["group"] in ("cliff", "deep") else 1
+            k = max(1, len(y) // 60) if tk["group"] in ("cliff", "deep") else max(1, len(y) // 40)
             ax0.plot(x, _smooth(y, k), ls, color=col, lw=1.2, label=lab)
             h = r.get("history")
             base = doc["tuning"][name]["stationary" if lab == "static_stationary" else "hindsight"] or {}

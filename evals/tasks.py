@@ -323,7 +323,7 @@ class CliffTask(Task):
                 ep_len += 1
                 if s2 == goal or ep_len >= tmax:
                     returns.append(ep_ret)
-                    ends.append(j + 1)
+                    ends.append(int(j) + 1)
                     s, ep_ret, ep_len = start, 0.0, 0
                 else:
                     s = s2
