@@ -23,6 +23,7 @@ if ! command -v prometheus >/dev/null || ! command -v promtool >/dev/null; then
   [[ $(id -u) -eq 0 ]] || fail "prometheus/promtool missing and not root: apt-get install prometheus"
   say "installing Debian's prometheus package (prometheus, promtool)"
   apt-get update -qq
+  apt-cache show prometheus >/dev/null 2>&1 || fail "apt has no package named prometheus"
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends prometheus >/dev/null
 fi
 command -v python3 >/dev/null || fail "python3 is required"
@@ -210,7 +211,7 @@ say "feeding two sessions (t-robust for 45 s, t-paper for 15 s) with drift and n
 timeout 90 python3 "$DEPLOY/feed_demo.py" --url "http://127.0.0.1:$HPORT" --seconds 45 \
   --stop-after 15 --prefix t --htsched-binary "$BIN" >"$TMP/feed.log" 2>&1 &
 FEED=$!
-PIDS+=($FEED)
+PIDS+=("$FEED")
 
 # --- the checks, while t-robust is still being fed ----------------------------------------------
 python3 - "http://127.0.0.1:$PPORT" "$DEPLOY" "$FEED" <<'PY'
