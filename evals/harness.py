@@ -188,7 +188,7 @@ def job_key(task: str, method: str, base: dict, seed: int, drifting: bool) -> st
 
 def run_job(key: str) -> tuple[str, dict]:
     task_name, method, base, seed, drifting = json.loads(key)
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     try:
         task = _tasks()[task_name]
         mcfg = None
@@ -205,6 +205,7 @@ def run_job(key: str) -> tuple[str, dict]:
     except Exception as e:  # noqa: BLE001 - one failed run must not stop the suite
         out = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()[-2000:]}
     out["wall_s"] = time.time() - t0
+    out["worker_cpu_s"] = time.process_time() - c0  # this worker's CPU (not the server's)
     return key, out
 
 

@@ -77,6 +77,12 @@ def markdown(doc: dict, tasks: dict) -> str:
     t = doc["timings"]
     L.append(f"- wall time {t.get('total_s', 0):.0f} s (tuning {t.get('tuning_s', 0):.0f} s, "
              f"test {t.get('test_s', 0):.0f} s) on {doc['config'].get('workers', 2)} workers")
+    jw = t.get("job_wall_s_per_task") or t.get("cpu_s_per_task") or {}
+    jc = t.get("worker_cpu_s_per_task") or {}
+    if jw:
+        L.append("- summed run time per task (wall of its runs in the workers"
+                 + (", and the workers' CPU" if jc else "") + "): "
+                 + ", ".join(f"{n} {jw[n]:.0f} s" + (f" ({jc[n]:.0f} s CPU)" if n in jc else "") for n in jw))
     if doc.get("deep_note"):
         L.append(f"- deep tasks skipped: {doc['deep_note']}")
     L.append("")

@@ -173,7 +173,11 @@ def main(argv=None) -> int:
         per_task_wall[json.loads(k)[0]] = per_task_wall.get(json.loads(k)[0], 0.0) + out.get("wall_s", 0.0)
     for k, out in tune_res.items():
         per_task_wall[json.loads(k)[0]] = per_task_wall.get(json.loads(k)[0], 0.0) + out.get("wall_s", 0.0)
-    timings["cpu_s_per_task"] = per_task_wall
+    timings["job_wall_s_per_task"] = per_task_wall
+    cpu = {}
+    for k, out in list(raw.items()) + list(tune_res.items()):
+        cpu[json.loads(k)[0]] = cpu.get(json.loads(k)[0], 0.0) + out.get("worker_cpu_s", 0.0)
+    timings["worker_cpu_s_per_task"] = cpu
 
     doc = {
         "quick": args.quick, "groups": sorted(groups) if groups else list(GROUPS),

@@ -6,7 +6,9 @@ of the wire (e.g. the snapshot carried inside the transitions batch) is a one-pl
 * `session_config(cfg, task_cfg, method, base)` builds a session config from `evals/config.json`
   only (the common block, the task's overrides, the method's block, the base mapped to `eta0`,
   `depth0`, …, and, for methods with `bounds_factor`, eta_min/eta_max = eta0/f, eta0·f);
-* `open_session(...)` creates it and turns "preset not available" into `NotAvailable`;
+* `method_config(...)` is what a task receives as `method_cfg`; `create(url, method_cfg,
+  features)` creates the session and turns a refused config ("preset not available") into
+  `NotAvailable`;
 * `send(sess, batch, q, weights)` posts a batch and the Q snapshot taken at its last step.
 """
 
