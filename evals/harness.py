@@ -209,20 +209,53 @@ def run_job(key: str) -> tuple[str, dict]:
     return key, out
 
 
-def run_jobs(keys: list[str], pool, log, label: str) -> dict[str, dict]:
+def run_jobs(keys: list[str], pool, log, label: str, transform=None, cache=None, sink=None,
+             fingerprint=None) -> dict[str, dict]:
+    """Run `keys` (in the pool, or in-process without one). `transform(key, out)` slims each
+    result as it arrives; with `cache` ({key: (fingerprint, result)}) a key whose fingerprint
+    matches is not run again; `sink` (a text file) gets one JSON line per finished run, so an
+    interrupted run can be resumed (`--resume`)."""
     results: dict[str, dict] = {}
-    if not keys:
+    todo = []
+    for k in keys:
+        hit = (cache or {}).get(k)
+        if hit is not None and fingerprint is not None and hit[0] == fingerprint(k):
+            results[k] = hit[1]
+        else:
+            todo.append(k)
+    if len(todo) < len(keys):
+        log(f"  [{label}] {len(keys) - len(todo)} runs reused from the resume file")
+    if not todo:
         return results
     t0 = time.time()
-    n = len(keys)
-    it = pool.imap_unordered(run_job, keys) if pool is not None else map(run_job, keys)
+    n = len(todo)
+    it = pool.imap_unordered(run_job, todo) if pool is not None else map(run_job, todo)
     for i, (key, out) in enumerate(it, 1):
-        results[key] = out
         if "error" in out:
             log(f"  [{label}] ERROR {key}: {out['error']}")
+        out = transform(key, out) if transform is not None else out
+        results[key] = out
+        if sink is not None:
+            sink.write(json.dumps({"key": key, "fp": fingerprint(key) if fingerprint else None,
+                                   "out": _json_safe(out)}) + "\n")
+            sink.flush()
         if i == n or i % max(1, n // 10) == 0:
             log(f"  [{label}] {i}/{n} runs, {time.time() - t0:.0f} s")
     return results
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None if math.isnan(obj) else (1e308 if obj > 0 else -1e308)
+    return obj
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,11 +9,13 @@ targets, report.md, results.json and figures in --out.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import multiprocessing as mp
 import os
 import pathlib
+import signal
 import subprocess
 import sys
 import time
@@ -74,6 +76,9 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(HERE / "config.json"))
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--no-server", action="store_true", help="static learners only")
+    ap.add_argument("--resume", action="store_true",
+                    help="reuse the runs recorded in OUT/runs.jsonl by an interrupted run (same "
+                         "task and method configs, same server binary)")
     args = ap.parse_args(argv)
 
     t_start = time.time()
@@ -106,6 +111,42 @@ def main(argv=None) -> int:
 
     srv = None if args.no_server else start_server(log)
     url = srv.url if srv is not None else None
+
+    def on_term(signum, frame):  # a SIGTERM stops the pool and the server like Ctrl-C does
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    binary = _binary_identity()
+    rep_seed = test_seeds[0]
+
+    def fingerprint(key):
+        name, method, base, _seed, _drifting = json.loads(key)
+        task = tasks[name]
+        parts = [getattr(task, "cfg", {}), args.quick]
+        if method != harness.STATIC:
+            parts += [service.method_config(cfg, task.cfg, method, base), binary]
+        return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+    resume_path = out_dir / "runs.jsonl"
+    cache = {}
+    if args.resume and resume_path.exists():
+        for line in resume_path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+                cache[rec["key"]] = (rec["fp"], rec["out"])
+            except (ValueError, KeyError):
+                continue
+        log(f"resume: {len(cache)} recorded runs in {resume_path}")
+    sink = open(resume_path, "a" if args.resume else "w")
+
+    def slim_tune(key, out):
+        return harness.run_summary(out)
+
+    def slim_test(key, out):
+        seed = json.loads(key)[3]
+        slim = _slim(out, keep_curves=(seed == rep_seed))
+        slim["_summary"] = harness.run_summary(out)
+        return slim
     workers = args.workers or int(cfg.get("workers", 2))
     ctx = mp.get_context("spawn")
     pool = ctx.Pool(workers, initializer=harness.worker_init, initargs=(cfg, args.quick, groups, url)) \
@@ -119,7 +160,7 @@ def main(argv=None) -> int:
         keys = harness.tuning_keys(tasks, tune_seeds)
         keys.sort(key=lambda k: _cost_rank(tasks, k))
         log(f"tuning: {len(keys)} static runs")
-        tune_res = harness.run_jobs(keys, pool, log, "tune")
+        tune_res = harness.run_jobs(keys, pool, log, "tune", slim_tune, cache, sink, fingerprint)
         timings["tuning_s"] = time.time() - t0
         bases, tuning = {}, {}
         for name, task in tasks.items():
@@ -135,7 +176,7 @@ def main(argv=None) -> int:
         plan, keys = harness.test_plan(tasks, bases, cfg, test_seeds)
         keys.sort(key=lambda k: _cost_rank(tasks, k))
         log(f"test: {len(keys)} runs")
-        raw = harness.run_jobs(keys, pool, log, "test")
+        results = harness.run_jobs(keys, pool, log, "test", slim_test, cache, sink, fingerprint)
         timings["test_s"] = time.time() - t0
     except KeyboardInterrupt:
         if pool is not None:
@@ -155,13 +196,7 @@ def main(argv=None) -> int:
             srv.stop()
 
     # (3) statistics, targets, outputs ---------------------------------------------------------
-    rep_seed = test_seeds[0]
-    results = {}
-    for k, out in raw.items():
-        seed = json.loads(k)[3]
-        slim = _slim(out, keep_curves=(seed == rep_seed))
-        slim["_summary"] = harness.run_summary(out)
-        results[k] = slim
+    sink.close()
     tables, corr = {}, {}
     for name, task in tasks.items():
         tables[name] = harness.compare(task, plan[name], results, test_seeds)
@@ -169,13 +204,13 @@ def main(argv=None) -> int:
     tg = harness.targets(tasks, tables, cfg, results)
     timings["total_s"] = time.time() - t_start
     per_task_wall = {}
-    for k, out in raw.items():
+    for k, out in results.items():
         per_task_wall[json.loads(k)[0]] = per_task_wall.get(json.loads(k)[0], 0.0) + out.get("wall_s", 0.0)
     for k, out in tune_res.items():
         per_task_wall[json.loads(k)[0]] = per_task_wall.get(json.loads(k)[0], 0.0) + out.get("wall_s", 0.0)
     timings["job_wall_s_per_task"] = per_task_wall
     cpu = {}
-    for k, out in list(raw.items()) + list(tune_res.items()):
+    for k, out in list(results.items()) + list(tune_res.items()):
         cpu[json.loads(k)[0]] = cpu.get(json.loads(k)[0], 0.0) + out.get("worker_cpu_s", 0.0)
     timings["worker_cpu_s_per_task"] = cpu
 
@@ -201,6 +236,19 @@ def main(argv=None) -> int:
     print(report.targets_markdown(doc))
     log_file.close()
     return 0
+
+
+def _binary_identity():
+    """Which server binary answered (path, size, mtime): schedule runs are only reused by
+    --resume when the binary is the same."""
+    try:
+        from htsched.server import find_binary
+
+        path = find_binary()
+        st = os.stat(path)
+        return [str(path), st.st_size, st.st_mtime_ns]
+    except Exception:  # noqa: BLE001
+        return None
 
 
 def _cost_rank(tasks, key):
