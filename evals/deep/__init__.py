@@ -34,8 +34,8 @@ TASKS: dict[str, dict] = {
         "env": "CartPole-v1",
         "obs_dim": 4,
         "n_actions": 2,
-        "drift": ("pole half-length 0.5·2^(1.5z), pole mass 0.1·2^(1.5z), cart mass 2^(0.5z), "
-                  "push force 10·2^(-z); z ∈ [-1, 1]"),
+        "drift": ("pole half-length 0.5·3^z m (0.17 … 1.5; a policy trained at 0.5 and frozen "
+                  "falls from ≈ 500 to 40 at 1.5); z ∈ [-1, 1]"),
         "drift_parameter": "z",
         "steps": 40_000,
         "quick_steps": 5_000,
@@ -52,8 +52,8 @@ TASKS: dict[str, dict] = {
         "env": "Acrobot-v1",
         "obs_dim": 6,
         "n_actions": 3,
-        "drift": ("outer link mass 2^z, inner link length 2^(0.5z), motor torque 2^(-0.6z); "
-                  "z ∈ [-1, 1]"),
+        "drift": ("motor torque 2^(-0.75z) N·m (1.68 … 0.59) and outer-link mass 2^(0.5z) kg "
+                  "(0.71 … 1.41): the swing-up gets harder for z > 0; z ∈ [-1, 1]"),
         "drift_parameter": "z",
         "steps": 40_000,
         "quick_steps": 5_000,

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -40,7 +40,6 @@ class DQNConfig:
     grad_clip: float = 10.0
     double: bool = True            # Double DQN target: the online net picks a', the target rates it
     max_episode_steps: int = 500   # the gymnasium default of both tasks
-    extra: dict = field(default_factory=dict)
 
 
 class FlatMLP:
@@ -212,7 +211,7 @@ class Replay:
 
 
 def train(task: str, cfg: DQNConfig, seed: int, drifting: bool = True,
-          scheduler_factory=None, snapshot_states: int = 64) -> dict:
+          scheduler_factory=None, snapshot_states: int = 64, fixed_z: float | None = None) -> dict:
     """Train one DQN run. ``scheduler_factory(agent) -> HTScheduler | None`` wires the service.
 
     Returns the raw curves; ``run_episode_task`` in ``__init__`` turns them into the harness'
@@ -223,7 +222,7 @@ def train(task: str, cfg: DQNConfig, seed: int, drifting: bool = True,
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     rng = np.random.default_rng([seed, 1])
-    env, z, speed = make_env(task, seed, cfg.n_steps, drifting)
+    env, z, speed = make_env(task, seed, cfg.n_steps, drifting, fixed_z, cfg.max_episode_steps)
     n_obs = env.observation_space.shape[0]
     n_act = env.action_space.n
     scale = OBS_SCALE[task].astype(np.float32)

@@ -24,9 +24,9 @@ import gymnasium as gym
 import numpy as np
 
 STATIONARY_FRAC = 0.25
-# Mean |speed| is about 0.85 * base_speed; with base_speed = 5 / n_drift the coordinate travels
-# ≈ 4 units over the drift phase: two to three crossings of the whole range.
-BASE_SPEED_PATH = 5.0
+# Mean |speed| is about 0.85 * base_speed; with base_speed = 6 / n_drift the coordinate travels
+# ≈ 5 units over the drift phase: two or three crossings of the whole range.
+BASE_SPEED_PATH = 6.0
 
 
 def drift_path(seed: int, n_steps: int, drifting: bool = True,
@@ -65,44 +65,38 @@ def drift_path(seed: int, n_steps: int, drifting: bool = True,
 
 
 # ------------------------------------------------------------------------------------------
-# The physics of each task as a function of z.
+# The physics of each task as a function of z (z = 0 is gymnasium's default physics).
+#
+# Chosen by measurement (README): a DQN policy trained at z = 0 and then frozen keeps ≈ 500 on
+# CartPole under a wind of ±8 N, a pole mass ×10 or a push force ×0.3 … ×3, but falls to 66 at a
+# pole half-length of 1.0 and to 40 at 1.5: the pole length is the drift that forces relearning.
+# On Acrobot a frozen policy (an energy pump) shrugs off link masses, lengths and a bias torque;
+# what matters is the motor's strength, so Acrobot's drift is mostly a drift of difficulty.
+
+CARTPOLE_LENGTH_RATIO = 3.0   # half-length 0.5·3^z: 0.17 … 1.5 m
+ACROBOT_TORQUE_EXP = -0.75    # motor torque 2^(-0.75z): 1.68 … 0.59 N·m
+ACROBOT_MASS_EXP = 0.5        # outer-link mass 2^(0.5z): 0.71 … 1.41 kg
+
 
 def cartpole_physics(z: float) -> dict:
-    """z = -1: a short, light pole pushed hard (fast, twitchy dynamics); z = +1: a long, heavy
-    pole on a heavy cart with a weak push (slow, sluggish, easy to over-steer)."""
-    return {
-        "length": 0.5 * 2.0 ** (1.5 * z),      # half-length 0.18 … 1.41 (default 0.5)
-        "masspole": 0.1 * 2.0 ** (1.5 * z),    # 0.035 … 0.28 (default 0.1)
-        "masscart": 1.0 * 2.0 ** (0.5 * z),    # 0.71 … 1.41 (default 1.0)
-        "force_mag": 10.0 * 2.0 ** (-1.0 * z),  # 20 … 5 (default 10)
-    }
+    """The pole's half-length 0.5·3^z m (gymnasium's 0.5 at z = 0)."""
+    return {"length": 0.5 * CARTPOLE_LENGTH_RATIO ** z}
 
 
-def apply_cartpole(env, z: float) -> None:
-    p = cartpole_physics(z)
-    env.length = p["length"]
-    env.masspole = p["masspole"]
-    env.masscart = p["masscart"]
-    env.force_mag = p["force_mag"]
-    env.total_mass = env.masspole + env.masscart
+def apply_cartpole(env, z: float, action=None) -> None:
+    env.length = cartpole_physics(z)["length"]
     env.polemass_length = env.masspole * env.length
 
 
 def acrobot_physics(z: float) -> dict:
-    """z = +1: a heavy, long outer link driven by a weak motor (much harder to swing up);
-    z = -1: a light, short outer link and a strong motor."""
-    return {
-        "LINK_MASS_2": 1.0 * 2.0 ** z,           # 0.5 … 2 (default 1)
-        "LINK_LENGTH_1": 1.0 * 2.0 ** (0.5 * z),  # 0.71 … 1.41 (default 1)
-        "torque": 1.0 * 2.0 ** (-0.6 * z),        # 1.52 … 0.66 (default 1)
-    }
+    """Motor torque 2^(-0.75z) N·m (weaker for z > 0) and outer-link mass 2^(0.5z) kg."""
+    return {"torque": 2.0 ** (ACROBOT_TORQUE_EXP * z), "LINK_MASS_2": 2.0 ** (ACROBOT_MASS_EXP * z)}
 
 
-def apply_acrobot(env, z: float) -> None:
+def apply_acrobot(env, z: float, action=None) -> None:
     p = acrobot_physics(z)
-    env.LINK_MASS_2 = p["LINK_MASS_2"]
-    env.LINK_LENGTH_1 = p["LINK_LENGTH_1"]
     env.AVAIL_TORQUE = [-p["torque"], 0.0, p["torque"]]
+    env.LINK_MASS_2 = p["LINK_MASS_2"]
 
 
 class DriftWrapper(gym.Wrapper):
@@ -113,11 +107,13 @@ class DriftWrapper(gym.Wrapper):
         self.z = z
         self.apply = apply
         self.t = 0  # steps taken so far
-        self.apply(self.env.unwrapped, float(z[0]) if len(z) else 0.0)
+
+    @property
+    def z_now(self) -> float:
+        return float(self.z[min(self.t, len(self.z) - 1)]) if len(self.z) else 0.0
 
     def step(self, action):
-        i = min(self.t, len(self.z) - 1)
-        self.apply(self.env.unwrapped, float(self.z[i]))
+        self.apply(self.env.unwrapped, self.z_now, action)
         self.t += 1
         return self.env.step(action)
 
@@ -133,10 +129,15 @@ APPLY = {"cartpole": apply_cartpole, "acrobot": apply_acrobot}
 PHYSICS = {"cartpole": cartpole_physics, "acrobot": acrobot_physics}
 
 
-def make_env(task: str, seed: int, n_steps: int, drifting: bool = True):
-    """The wrapped environment and the drift realisation (z, speed) per step."""
+def make_env(task: str, seed: int, n_steps: int, drifting: bool = True,
+             fixed_z: float | None = None, max_episode_steps: int = 500):
+    """The wrapped environment and the drift realisation (z, speed) per step.
+
+    ``fixed_z`` (calibration only) holds the physics at that z for the whole run."""
     z, v = drift_path(seed, n_steps, drifting)
-    env = gym.make(GYM_ID[task])
+    if fixed_z is not None:
+        z, v = np.full(n_steps, float(fixed_z)), np.zeros(n_steps)
+    env = gym.make(GYM_ID[task], max_episode_steps=max_episode_steps)
     env = DriftWrapper(env, z, APPLY[task])
     env.action_space.seed(seed)
     return env, z, v

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Union
 
 import numpy as np
 import torch
@@ -328,8 +328,10 @@ class HTScheduler:
                 return self._call(
                     lambda: self.session.post_transitions(**batch, snapshot=snap_obj),
                     n_transitions=n, reraise_422=True)
-            except Unprocessable as exc:
-                if not self._refuses_snapshot_field(exc):
+            except (Unprocessable, TypeError) as exc:
+                # 422 naming `snapshot`: a server without the field; TypeError: a client
+                # without the keyword. Either way: separate snapshots from now on.
+                if isinstance(exc, Unprocessable) and not self._refuses_snapshot_field(exc):
                     raise
                 self.combined_snapshots = False
         out = self._call(lambda: self.session.post_transitions(**batch), n_transitions=n)
@@ -382,7 +384,8 @@ class HTScheduler:
         try:
             out = fn()
         except Exception as exc:  # noqa: BLE001 - classified below
-            if reraise_422 and isinstance(exc, Unprocessable) and self._refuses_snapshot_field(exc):
+            if reraise_422 and (isinstance(exc, TypeError) or (
+                    isinstance(exc, Unprocessable) and self._refuses_snapshot_field(exc))):
                 raise
             if not _is_outage(exc):
                 raise
