@@ -34,7 +34,7 @@ pub struct Metrics {
 }
 
 /// The `(proxy, stage)` label pairs of the per-session `proxy` gauge.
-const PROXY_SERIES: [(&str, &str); 7] = [
+const PROXY_SERIES: [(&str, &str); 10] = [
     ("pl", "raw"),
     ("curv", "raw"),
     ("kink", "raw"),
@@ -42,6 +42,11 @@ const PROXY_SERIES: [(&str, &str); 7] = [
     ("pl", "smoothed"),
     ("curv", "smoothed"),
     ("kink", "smoothed"),
+    // The tracking signal (docs/tracking.md): drift evidence in null standard deviations, and
+    // 1 while the dead band has been left.
+    ("drift_z", "raw"),
+    ("drift_z", "smoothed"),
+    ("drift_detected", "smoothed"),
 ];
 
 /// The `param` labels of the per-session `schedule` gauge, in `record_schedule`'s order.
@@ -198,6 +203,14 @@ impl Metrics {
         set("pl", "smoothed", Some(smoothed.pl));
         set("curv", "smoothed", Some(smoothed.curv));
         set("kink", "smoothed", Some(smoothed.kink));
+        let drift = &schedule.proxies.drift;
+        set("drift_z", "raw", drift.z);
+        set("drift_z", "smoothed", Some(drift.smoothed_z));
+        set(
+            "drift_detected",
+            "smoothed",
+            Some(f64::from(u8::from(drift.detected))),
+        );
         let values = [
             schedule.eta,
             schedule.nu,

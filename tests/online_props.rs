@@ -114,7 +114,7 @@ proptest! {
         let c = s.config.clone();
         for (chunk, gap) in (0..400).step_by(50).zip(&gaps) {
             let idx = chunk..chunk + 50;
-            s.q_snapshot(QSnapshot { t: None, q: Some(vec![vec![0.0, *gap], vec![1.0, -1.0]]), candidates: None }).unwrap();
+            s.q_snapshot(QSnapshot { t: None, q: Some(vec![vec![0.0, *gap], vec![1.0, -1.0]]), candidates: None, weights: None }).unwrap();
             let out = s.ingest(TransitionBatch {
                 s: Some(states[idx.clone()].to_vec()),
                 a: Some(json!(states[idx.clone()].iter().map(|x| x % 2).collect::<Vec<_>>())),

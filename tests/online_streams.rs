@@ -133,6 +133,7 @@ fn every_proxy_and_the_schedule_match_a_hand_computation() {
             t: Some(10),
             q: Some(vec![vec![1.0, 1.005], vec![0.0, 2.0]]),
             candidates: None,
+            weights: None,
         })
         .unwrap();
     assert!(close(snap.gap, 0.005));
@@ -265,11 +266,13 @@ fn a_recorded_stream_gives_identical_histories_whatever_the_batch_cuts() {
             t: Some(1500),
             q: Some(vec![vec![0.0, 0.5, 0.2]]),
             candidates: None,
+            weights: None,
         },
         QSnapshot {
             t: Some(5000),
             candidates: Some(vec![vec![1.0, 0.995], vec![3.0, 0.0, 1.0]]),
             q: None,
+            weights: None,
         },
     ];
     let run = |batch: usize| {
@@ -591,14 +594,16 @@ fn a_refused_batch_leaves_the_session_unchanged() {
         .q_snapshot(QSnapshot {
             t: None,
             q: Some(vec![vec![1.0, f64::NAN]]),
-            candidates: None
+            candidates: None,
+            weights: None,
         })
         .is_err());
     assert!(matches!(
         s.q_snapshot(QSnapshot {
             t: Some(3),
             q: Some(vec![vec![1.0, 2.0]]),
-            candidates: None
+            candidates: None,
+            weights: None,
         }),
         Err(OnlineError::StepConflict { .. })
     ));
@@ -834,6 +839,7 @@ fn the_gap_is_kept_with_its_age_and_the_relative_threshold_scales_with_q() {
                 t: Some(5),
                 q: Some(vec![vec![100.0, 99.5, 0.0], vec![300.0, 0.0, 10.0]]),
                 candidates: None,
+                weights: None,
             })
             .unwrap();
         assert!(close(out.gap, 0.5));

@@ -294,9 +294,16 @@ pub(crate) fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
     if matches!(object.get("r"), Some(Value::Array(_))) {
         return from_value(Value::Object(object));
     }
+    // A single transition's snapshot is an object, not a column: it is not wrapped.
     let wrapped = object
         .into_iter()
-        .map(|(key, value)| (key, Value::Array(vec![value])))
+        .map(|(key, value)| {
+            if key == "snapshot" {
+                (key, value)
+            } else {
+                (key, Value::Array(vec![value]))
+            }
+        })
         .collect();
     from_value(Value::Object(wrapped))
 }

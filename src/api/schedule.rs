@@ -328,6 +328,7 @@ mod tests {
                     curv: 0.0,
                     kink: 0.0,
                 },
+                drift: Default::default(),
             },
             geometric_load: 1900.0,
             regime: Regime::LengthKink,

@@ -166,6 +166,9 @@ pub struct CreatedSession {
     pub config: SessionConfig,
     pub labels: std::collections::BTreeMap<String, String>,
     pub schedule: crate::online::Schedule,
+    /// Bounds on η, ν, λ that the service derived from the base values sent (a base is never
+    /// clipped silently: a base outside bounds that were sent is refused with 400).
+    pub derived_bounds: Vec<crate::online::config::DerivedBound>,
 }
 
 /// Create a session: `{id?, config?, labels?}` → 201 with the resolved config and the base
@@ -197,8 +200,10 @@ pub async fn create_session(
             e
         })?
     };
+    let input = create.config.clone();
     let handle = state.sessions.create(create).map_err(create_error)?;
     let detail = handle.detail();
+    let derived_bounds = detail.config.derived_bounds(&input);
     state.metrics.record_schedule(&detail.id, &detail.schedule);
     let location = format!("/v1/sessions/{}", detail.id);
     let body = CreatedSession {
@@ -206,6 +211,7 @@ pub async fn create_session(
         config: detail.config,
         labels: detail.labels,
         schedule: detail.schedule,
+        derived_bounds,
     };
     Ok((
         StatusCode::CREATED,

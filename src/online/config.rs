@@ -28,6 +28,20 @@ pub enum Preset {
     /// Debiased per-key drifts, visit-weighted mean over keys, quantile gap, relative kink
     /// threshold and warm-up normalisation: a drift *signal* that reads ≈ 0 when stationary.
     Robust,
+    /// The drift-response policy of docs/tracking.md: the `robust` estimator choices over every
+    /// eligible key (`minibatch = 0`, no normalisation), and `policy = tracking`.
+    Tracking,
+}
+
+/// How the schedule is computed from the proxies (SPEC §1.4, docs/tracking.md).
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Policy {
+    /// The paper's formulas (SPEC §1.4 step 3) with EMA and hysteresis on PL̃, Curṽ, Kink̃.
+    #[default]
+    Paper,
+    /// Base values inside a noise-calibrated dead band, a tracking step size outside it.
+    Tracking,
 }
 
 #[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
@@ -215,6 +229,23 @@ macro_rules! config_fields {
             pub gap_scale: Option<GapScale>,
             #[serde(default, skip_serializing_if = "Option::is_none")]
             pub normalize: Option<Normalize>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub policy: Option<Policy>,
+            /// M: transitions sampled (with replacement, seeded) from the recent window; 0 = all
+            /// eligible keys. Default 256, and 0 under the `tracking` preset.
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub minibatch: Option<u64>,
+            /// Bounds on η, ν and λ. Omitted, they are derived from the base (see `derive_bounds`).
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub eta_min: Option<f64>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub eta_max: Option<f64>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub nu_min: Option<f64>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub nu_max: Option<f64>,
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub lambda_max: Option<f64>,
             $( $(#[$doc])* #[serde(default, skip_serializing_if = "Option::is_none")] pub $name: Option<$ty>, )*
         }
 
@@ -229,23 +260,41 @@ macro_rules! config_fields {
             pub gap_aggregate: GapAggregate,
             pub gap_scale: GapScale,
             pub normalize: Normalize,
+            pub policy: Policy,
+            pub minibatch: u64,
+            pub eta_min: f64,
+            pub eta_max: f64,
+            pub nu_min: f64,
+            pub nu_max: f64,
+            pub lambda_max: f64,
             $( $(#[$doc])* pub $name: $ty, )*
         }
 
         impl SessionConfig {
             fn fill(input: &SessionConfigInput) -> SessionConfig {
                 let preset = input.preset.unwrap_or_default();
-                let robust = preset == Preset::Robust;
-                SessionConfig {
+                let tracking = preset == Preset::Tracking;
+                let robust = preset == Preset::Robust || tracking;
+                let mut config = SessionConfig {
                     preset,
                     features: input.features.clone().unwrap_or_default(),
                     drift_estimator: input.drift_estimator.unwrap_or(if robust { DriftEstimator::Debiased } else { DriftEstimator::Plain }),
                     key_aggregate: input.key_aggregate.unwrap_or(if robust { KeyAggregate::Mean } else { KeyAggregate::Max }),
                     gap_aggregate: input.gap_aggregate.unwrap_or(if robust { GapAggregate::Quantile } else { GapAggregate::Min }),
                     gap_scale: input.gap_scale.unwrap_or(if robust { GapScale::Relative } else { GapScale::Absolute }),
-                    normalize: input.normalize.unwrap_or(if robust { Normalize::Warmup } else { Normalize::None }),
+                    normalize: input.normalize.unwrap_or(if robust && !tracking { Normalize::Warmup } else { Normalize::None }),
+                    policy: input.policy.unwrap_or(if tracking { Policy::Tracking } else { Policy::Paper }),
+                    minibatch: input.minibatch.unwrap_or(if tracking { 0 } else { 256 }),
+                    // Placeholders: `derive_bounds` fills every bound that was not sent.
+                    eta_min: 0.0,
+                    eta_max: 0.0,
+                    nu_min: 0.0,
+                    nu_max: 0.0,
+                    lambda_max: 0.0,
                     $( $name: input.$name.unwrap_or($default), )*
-                }
+                };
+                config.derive_bounds(input);
+                config
             }
         }
     };
@@ -271,8 +320,6 @@ config_fields! {
     clip_max: f64 = 10.0,
     /// N: a key is eligible only with ≥ N samples in both windows.
     min_samples: u64 = 8,
-    /// M: transitions sampled (with replacement, seeded) from the recent window; 0 = all keys.
-    minibatch: u64 = 256,
     seed: u64 = 0,
     lipschitz_scale: f64 = 1.0,
     gap_epsilon: f64 = 0.01,
@@ -283,13 +330,8 @@ config_fields! {
     gap_quantile: f64 = 0.1,
     eta_direction: EtaDirection = EtaDirection::Down,
     eta0: f64 = 3e-4,
-    eta_min: f64 = 3e-5,
-    eta_max: f64 = 3e-4,
     nu0: f64 = 5e-3,
-    nu_min: f64 = 2.5e-4,
-    nu_max: f64 = 5e-3,
     lambda0: f64 = 1e-4,
-    lambda_max: f64 = 1e-2,
     alpha1: f64 = 1.0,
     alpha2: f64 = 1.0,
     beta1: f64 = 1.0,
@@ -311,6 +353,44 @@ config_fields! {
     regime_kink: f64 = 0.5,
     /// Most transitions that may share one step (parallel environments); bounds the windows.
     transitions_per_step: u64 = 1,
+    /// `tracking`: the dead band on the smoothed drift evidence z̃ (in null standard
+    /// deviations): the schedule leaves base when z̃ ≥ `drift_z_on` and returns when z̃ <
+    /// `drift_z_off`.
+    drift_z_on: f64 = 3.0,
+    drift_z_off: f64 = 2.0,
+    /// `tracking`: EMA coefficient of z and ρ over ticks.
+    drift_beta: f64 = 0.7,
+    /// `tracking`: η = κ·(4ρ̃)^{1/3} inside [eta_min, eta_max].
+    kappa: f64 = 3.0,
+    /// `tracking`: the default eta_max is `eta_range`·eta0 (the largest multiplier of η and B).
+    eta_range: f64 = 4.0,
+    /// `tracking`: the default eta_min is eta0/`eta_range_down` (1: never below base).
+    eta_range_down: f64 = 1.0,
+    /// `tracking`: η changes only when it moves by at least this relative amount.
+    eta_hysteresis: f64 = 0.2,
+}
+
+/// A bound the service derived from a base value the trainer sent (reported at creation, so a
+/// base is never clipped silently).
+#[derive(Clone, Debug, Serialize, PartialEq, ToSchema)]
+pub struct DerivedBound {
+    pub field: &'static str,
+    pub value: f64,
+    pub rule: &'static str,
+}
+
+/// Whether the trainer sent a value that a bound is derived from.
+fn base_sent(input: &SessionConfigInput, bound: &str) -> bool {
+    match bound {
+        "eta_min" | "eta_max" => {
+            input.eta0.is_some()
+                || input.eta_range.is_some()
+                || input.eta_range_down.is_some()
+                || input.eta_direction.is_some()
+        }
+        "nu_min" | "nu_max" => input.nu0.is_some(),
+        _ => input.lambda0.is_some(),
+    }
 }
 
 fn invalid(field: &str, message: impl Into<String>) -> OnlineError {
@@ -330,6 +410,20 @@ fn finite_nonneg(field: &str, x: f64) -> Result<()> {
 fn finite_pos(field: &str, x: f64) -> Result<()> {
     if !x.is_finite() || x <= 0.0 {
         return Err(invalid(field, format!("must be finite and > 0, got {x}")));
+    }
+    Ok(())
+}
+
+/// A base outside bounds the trainer sent explicitly is refused (never clipped silently).
+fn outside(field: &str, base: f64, name: &str, lo: f64, hi: f64) -> Result<()> {
+    if base < lo || base > hi {
+        return Err(invalid(
+            field,
+            format!(
+                "{field} {base} is outside [{name}_min, {name}_max] = [{lo}, {hi}]; send bounds \
+                 around it, or omit them to have them derived from {field}"
+            ),
+        ));
     }
     Ok(())
 }
@@ -374,6 +468,93 @@ impl SessionConfig {
         Ok(config)
     }
 
+    /// The bounds on η, ν and λ that were not sent, derived from the base values so that a base
+    /// is never clipped. With the default bases they are the paper's defaults (3e-5, 3e-4,
+    /// 2.5e-4, 5e-3, 1e-2):
+    /// - `paper` policy, η falling (`eta_direction = down`): [η0/10, η0]; rising: [η0, 10·η0];
+    ///   ν ∈ [ν0/20, ν0]; λ ≤ 100·λ0 (1e-2 when λ0 = 0);
+    /// - `tracking` policy: η ∈ [η0, eta_range·η0], ν and λ at their base.
+    fn derive_bounds(&mut self, input: &SessionConfigInput) {
+        // Under the paper's policy a bound whose base was not sent keeps the SPEC's literal
+        // default (η0/10 is not exactly 3e-5 in floating point).
+        let paper_default = self.policy == Policy::Paper;
+        for (field, (value, _)) in self.bound_rules() {
+            let (given, default) = match field {
+                "eta_min" => (input.eta_min, 3e-5),
+                "eta_max" => (input.eta_max, 3e-4),
+                "nu_min" => (input.nu_min, 2.5e-4),
+                "nu_max" => (input.nu_max, 5e-3),
+                _ => (input.lambda_max, 1e-2),
+            };
+            let derived = if paper_default && !base_sent(input, field) {
+                default
+            } else {
+                value
+            };
+            let v = given.unwrap_or(derived);
+            match field {
+                "eta_min" => self.eta_min = v,
+                "eta_max" => self.eta_max = v,
+                "nu_min" => self.nu_min = v,
+                "nu_max" => self.nu_max = v,
+                _ => self.lambda_max = v,
+            }
+        }
+    }
+
+    /// (field, (derived value, the rule that gave it)) for each of the five bounds.
+    fn bound_rules(&self) -> [(&'static str, (f64, &'static str)); 5] {
+        let tracking = self.policy == Policy::Tracking;
+        let up = self.eta_direction == EtaDirection::Up;
+        let (eta_min, eta_max) = if tracking {
+            (
+                (self.eta0 / self.eta_range_down, "eta0/eta_range_down"),
+                (self.eta_range * self.eta0, "eta_range·eta0"),
+            )
+        } else if up {
+            ((self.eta0, "eta0"), (10.0 * self.eta0, "10·eta0"))
+        } else {
+            ((self.eta0 / 10.0, "eta0/10"), (self.eta0, "eta0"))
+        };
+        let (nu_min, nu_max) = if tracking {
+            ((self.nu0, "nu0 (tracking keeps ν)"), (self.nu0, "nu0"))
+        } else {
+            ((self.nu0 / 20.0, "nu0/20"), (self.nu0, "nu0"))
+        };
+        let lambda_max = if tracking {
+            (self.lambda0, "lambda0 (tracking keeps λ)")
+        } else if self.lambda0 > 0.0 {
+            (100.0 * self.lambda0, "100·lambda0")
+        } else {
+            (1e-2, "1e-2 (lambda0 = 0)")
+        };
+        [
+            ("eta_min", eta_min),
+            ("eta_max", eta_max),
+            ("nu_min", nu_min),
+            ("nu_max", nu_max),
+            ("lambda_max", lambda_max),
+        ]
+    }
+
+    /// The bounds derived from a base value the trainer sent (for the creation answer): every
+    /// bound not sent whose base was sent, or whose policy derives it.
+    pub fn derived_bounds(&self, input: &SessionConfigInput) -> Vec<DerivedBound> {
+        let sent = |field: &str| match field {
+            "eta_min" => input.eta_min.is_some(),
+            "eta_max" => input.eta_max.is_some(),
+            "nu_min" => input.nu_min.is_some(),
+            "nu_max" => input.nu_max.is_some(),
+            _ => input.lambda_max.is_some(),
+        };
+        let policy_derives = self.policy == Policy::Tracking;
+        self.bound_rules()
+            .into_iter()
+            .filter(|(field, _)| !sent(field) && (base_sent(input, field) || policy_derives))
+            .map(|(field, (value, rule))| DerivedBound { field, value, rule })
+            .collect()
+    }
+
     /// Check every invariant listed in the module header.
     pub fn validate(&self) -> Result<()> {
         let c = self;
@@ -414,6 +595,28 @@ impl SessionConfig {
             return Err(invalid("warmup_ticks", "must be in 1..=1000000"));
         }
         finite_pos("warmup_floor", c.warmup_floor)?;
+        for (name, x) in [("drift_z_on", c.drift_z_on), ("drift_z_off", c.drift_z_off)] {
+            if !x.is_finite() {
+                return Err(invalid(name, format!("must be finite, got {x}")));
+            }
+        }
+        if c.drift_z_off > c.drift_z_on {
+            return Err(invalid(
+                "drift_z_off",
+                format!(
+                    "drift_z_off {} > drift_z_on {} (the band would never close)",
+                    c.drift_z_off, c.drift_z_on
+                ),
+            ));
+        }
+        if !(0.0..1.0).contains(&c.drift_beta) {
+            return Err(invalid(
+                "drift_beta",
+                format!("must be in [0, 1), got {}", c.drift_beta),
+            ));
+        }
+        finite_pos("kappa", c.kappa)?;
+        finite_nonneg("eta_hysteresis", c.eta_hysteresis)?;
         finite_pos("clip_max", c.clip_max)?;
         if c.min_samples == 0 {
             return Err(invalid("min_samples", "must be ≥ 1"));
@@ -430,23 +633,35 @@ impl SessionConfig {
         unit_interval("key_quantile", c.key_quantile)?;
         unit_interval("gap_quantile", c.gap_quantile)?;
         finite_pos("eta0", c.eta0)?;
+        for (name, x) in [
+            ("eta_range", c.eta_range),
+            ("eta_range_down", c.eta_range_down),
+        ] {
+            if !(x.is_finite() && (1.0..=1e3).contains(&x)) {
+                return Err(invalid(name, format!("must be in [1, 1000], got {x}")));
+            }
+        }
         finite_nonneg("eta_min", c.eta_min)?;
         finite_nonneg("eta_max", c.eta_max)?;
-        if c.eta_min > c.eta_max {
+        // min > max with the base below the max: the min is at fault; otherwise the base is
+        // outside a bound that was sent (the other one was derived from the base).
+        if c.eta_min > c.eta_max && c.eta0 <= c.eta_max {
             return Err(invalid(
                 "eta_min",
                 format!("eta_min {} > eta_max {}", c.eta_min, c.eta_max),
             ));
         }
+        outside("eta0", c.eta0, "eta", c.eta_min, c.eta_max)?;
         finite_pos("nu0", c.nu0)?;
         finite_nonneg("nu_min", c.nu_min)?;
         finite_nonneg("nu_max", c.nu_max)?;
-        if c.nu_min > c.nu_max {
+        if c.nu_min > c.nu_max && c.nu0 <= c.nu_max {
             return Err(invalid(
                 "nu_min",
                 format!("nu_min {} > nu_max {}", c.nu_min, c.nu_max),
             ));
         }
+        outside("nu0", c.nu0, "nu", c.nu_min, c.nu_max)?;
         finite_nonneg("lambda0", c.lambda0)?;
         finite_nonneg("lambda_max", c.lambda_max)?;
         if c.lambda0 > c.lambda_max {
@@ -674,7 +889,20 @@ mod tests {
         assert_eq!(refused_field(r#"{"delta":0}"#), "delta");
         assert_eq!(refused_field(r#"{"depth0":40}"#), "depth0");
         assert_eq!(refused_field(r#"{"budget0":4000}"#), "budget0");
-        assert_eq!(refused_field(r#"{"lambda0":1}"#), "lambda0");
+        assert_eq!(
+            refused_field(r#"{"lambda0":1,"lambda_max":0.5}"#),
+            "lambda0"
+        );
+        assert_eq!(refused_field(r#"{"eta0":0.1,"eta_max":0.01}"#), "eta0");
+        assert_eq!(
+            refused_field(r#"{"nu0":0.1,"nu_min":0.5,"nu_max":1}"#),
+            "nu0"
+        );
+        assert_eq!(
+            refused_field(r#"{"drift_z_on":1,"drift_z_off":2}"#),
+            "drift_z_off"
+        );
+        assert_eq!(refused_field(r#"{"eta_range":0.5}"#), "eta_range");
         assert_eq!(refused_field(r#"{"gamma":1}"#), "gamma");
         assert_eq!(refused_field(r#"{"min_samples":0}"#), "min_samples");
         assert_eq!(refused_field(r#"{"key_quantile":1.5}"#), "key_quantile");
@@ -694,6 +922,33 @@ mod tests {
             refused_field(r#"{"features":{"vector":{"dim":3,"action_dim":2}}}"#),
             "features.vector.action_dim"
         );
+    }
+
+    #[test]
+    fn bounds_not_sent_move_around_the_base_and_are_reported() {
+        let paper = SessionConfig::resolve(&input(r#"{"eta0":0.14,"lambda0":1}"#)).unwrap();
+        assert_eq!((paper.eta_max, paper.lambda_max), (0.14, 100.0));
+        assert!((paper.eta_min - 0.014).abs() < 1e-15);
+        // ν's base was not sent: its bounds are the literal defaults and not reported.
+        assert_eq!((paper.nu_min, paper.nu_max), (2.5e-4, 5e-3));
+        let fields: Vec<&str> = paper
+            .derived_bounds(&input(r#"{"eta0":0.14,"lambda0":1}"#))
+            .iter()
+            .map(|d| d.field)
+            .collect();
+        assert_eq!(fields, ["eta_min", "eta_max", "lambda_max"]);
+        let tracking =
+            SessionConfig::resolve(&input(r#"{"preset":"tracking","eta0":0.1}"#)).unwrap();
+        assert_eq!((tracking.eta_min, tracking.eta_max), (0.1, 0.4));
+        assert_eq!((tracking.nu_min, tracking.nu_max), (5e-3, 5e-3));
+        assert_eq!(tracking.lambda_max, 1e-4);
+        assert_eq!(tracking.minibatch, 0);
+        assert_eq!(tracking.policy, Policy::Tracking);
+        // A bound that was sent wins.
+        let sent =
+            SessionConfig::resolve(&input(r#"{"preset":"tracking","eta0":0.1,"eta_max":0.2}"#))
+                .unwrap();
+        assert_eq!(sent.eta_max, 0.2);
     }
 
     #[test]

@@ -52,9 +52,29 @@ pub fn measure(snapshot: &QSnapshot, config: &SessionConfig) -> Result<GapReadin
     if rows.is_empty() {
         return Err(bad(name.into(), "needs at least one state"));
     }
+    if let Some(w) = &snapshot.weights {
+        if w.len() != rows.len() {
+            return Err(bad(
+                "weights".into(),
+                format!("has {} entries for {} states", w.len(), rows.len()),
+            ));
+        }
+        for (i, &x) in w.iter().enumerate() {
+            if !x.is_finite() || x < 0.0 {
+                return Err(bad(
+                    format!("weights[{i}]"),
+                    format!("must be finite and ≥ 0, got {x}"),
+                ));
+            }
+        }
+        if !w.iter().any(|&x| x > 0.0) {
+            return Err(bad("weights".into(), "at least one weight must be > 0"));
+        }
+    }
     let width = rows[0].len();
     let mut gaps = Vec::with_capacity(rows.len());
     let mut ranges = Vec::with_capacity(rows.len());
+    let mut weights = Vec::with_capacity(rows.len());
     for (i, row) in rows.iter().enumerate() {
         if rectangular && row.len() != width {
             return Err(bad(
@@ -89,17 +109,49 @@ pub fn measure(snapshot: &QSnapshot, config: &SessionConfig) -> Result<GapReadin
             }
             lowest = lowest.min(v);
         }
-        gaps.push(best - second);
-        ranges.push(best - lowest);
+        // States of weight 0 are validated but left out of the aggregates.
+        let w = snapshot.weights.as_ref().map_or(1.0, |w| w[i]);
+        if w > 0.0 {
+            gaps.push(best - second);
+            ranges.push(best - lowest);
+            weights.push(w);
+        }
     }
-    let gap = match config.gap_aggregate {
-        GapAggregate::Min => gaps.iter().copied().fold(f64::INFINITY, f64::min),
-        GapAggregate::Quantile => quantile(&mut gaps, config.gap_quantile),
+    let (gap, scale) = match &snapshot.weights {
+        None => (
+            match config.gap_aggregate {
+                GapAggregate::Min => gaps.iter().copied().fold(f64::INFINITY, f64::min),
+                GapAggregate::Quantile => quantile(&mut gaps, config.gap_quantile),
+            },
+            quantile(&mut ranges, 0.5),
+        ),
+        Some(_) => (
+            match config.gap_aggregate {
+                GapAggregate::Min => gaps.iter().copied().fold(f64::INFINITY, f64::min),
+                GapAggregate::Quantile => weighted_quantile(&gaps, &weights, config.gap_quantile),
+            },
+            weighted_quantile(&ranges, &weights, 0.5),
+        ),
     };
-    Ok(GapReading {
-        gap,
-        scale: quantile(&mut ranges, 0.5),
-    })
+    Ok(GapReading { gap, scale })
+}
+
+/// The weighted quantile by the inverted CDF: the smallest value whose cumulative weight
+/// reaches q of the total (numpy's `quantile(a, q, weights=w, method="inverted_cdf")`).
+/// `values` non-empty, weights > 0.
+pub fn weighted_quantile(values: &[f64], weights: &[f64], q: f64) -> f64 {
+    let mut order: Vec<usize> = (0..values.len()).collect();
+    order.sort_by(|&a, &b| values[a].total_cmp(&values[b]));
+    let total: f64 = weights.iter().sum();
+    let target = q * total;
+    let mut cumulative = 0.0;
+    for &i in &order {
+        cumulative += weights[i];
+        if cumulative >= target {
+            return values[i];
+        }
+    }
+    values[order[order.len() - 1]]
 }
 
 #[cfg(test)]
@@ -121,6 +173,7 @@ mod tests {
                 vec![5.0, 1.0, 2.0],
             ]),
             candidates: None,
+            weights: None,
         };
         let g = measure(&snap, &config("{}")).unwrap();
         // Per state: 0.5, 0 (a tie), 3; ranges 2, 1, 4 → median 2.
@@ -139,6 +192,7 @@ mod tests {
                 vec![0.0, 8.0],
             ]),
             q: None,
+            weights: None,
         };
         let g = measure(
             &snap,
@@ -162,11 +216,44 @@ mod tests {
             t: None,
             q: Some(rows),
             candidates: None,
+            weights: None,
         };
         assert_eq!(field(q(vec![vec![1.0, 2.0], vec![1.0]])), "q[1]");
         assert_eq!(field(q(vec![vec![1.0, f64::NAN]])), "q[0][1]");
         assert_eq!(field(q(vec![vec![1.0]])), "q[0]");
         assert_eq!(field(q(vec![])), "q");
         assert_eq!(field(QSnapshot::default()), "q");
+        let weighted = |w: Vec<f64>| QSnapshot {
+            q: Some(vec![vec![1.0, 2.0], vec![0.0, 1.0]]),
+            weights: Some(w),
+            ..QSnapshot::default()
+        };
+        assert_eq!(field(weighted(vec![1.0])), "weights");
+        assert_eq!(field(weighted(vec![1.0, -1.0])), "weights[1]");
+        assert_eq!(field(weighted(vec![0.0, 0.0])), "weights");
+    }
+
+    #[test]
+    fn weights_pick_the_states_that_matter() {
+        // Gaps 0.1, 1, 2, 3 with visit counts 1, 1, 10, 10: the weighted 10% quantile is the
+        // first value whose cumulative weight reaches 2.2, i.e. 2 (numpy inverted_cdf).
+        let snap = QSnapshot {
+            q: Some(vec![
+                vec![0.0, 0.1],
+                vec![0.0, 1.0],
+                vec![0.0, 2.0],
+                vec![0.0, 3.0],
+            ]),
+            weights: Some(vec![1.0, 1.0, 10.0, 10.0]),
+            ..QSnapshot::default()
+        };
+        let c = config(r#"{"gap_aggregate":"quantile","gap_quantile":0.1}"#);
+        assert_eq!(measure(&snap, &c).unwrap().gap, 2.0);
+        // A state of weight 0 is left out of the minimum too.
+        let zero = QSnapshot {
+            weights: Some(vec![0.0, 1.0, 1.0, 1.0]),
+            ..snap
+        };
+        assert_eq!(measure(&zero, &config("{}")).unwrap().gap, 1.0);
     }
 }

@@ -15,6 +15,7 @@ pub mod schedule;
 pub mod session;
 pub mod smoothing;
 pub mod store;
+pub mod tracking;
 pub mod window;
 
 pub use config::{SessionConfig, SessionConfigInput};

@@ -44,6 +44,8 @@ pub struct Multipliers {
 pub struct ProxyReport {
     pub raw: RawProxies,
     pub smoothed: SmoothedProxies,
+    /// The unitless drift signal of the `tracking` policy (computed under every policy).
+    pub drift: crate::online::tracking::DriftSignal,
 }
 
 /// Raw proxies at the latest tick; `None` (null) where undefined (SPEC §1.3).

@@ -21,11 +21,12 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::online::batch::{self, Position, Prepared, MAX_STEP};
-use crate::online::config::{GapScale, KeyAggregate};
+use crate::online::config::{GapScale, KeyAggregate, Policy};
 use crate::online::features::{encoder_for, VectorEncoder};
 use crate::online::gap::{self, quantile};
 use crate::online::schedule::{self, Params, ProxyReport, RawProxies, SmoothedProxies};
 use crate::online::smoothing::Smoother;
+use crate::online::tracking::{self, Tracker};
 use crate::online::window::Windows;
 use crate::online::{HistoryEntry, OnlineError, Result, Schedule, SessionConfig};
 
@@ -62,6 +63,11 @@ pub struct TransitionBatch {
     pub state: Option<Vec<Vec<f64>>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub phi_next: Option<Vec<Vec<f64>>>,
+    /// The Q snapshot taken at the batch's last step (the combined request of a trainer loop):
+    /// it counts at the tick that step closes, even when that tick is evaluated by this very
+    /// batch. Its `t`, if sent, must be that step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub snapshot: Option<QSnapshot>,
 }
 
 /// A Q-value snapshot (SPEC §1.3, §1.6): a B×A matrix `q` for discrete actions, or per state the
@@ -75,6 +81,10 @@ pub struct QSnapshot {
     pub q: Option<Vec<Vec<f64>>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub candidates: Option<Vec<Vec<f64>>>,
+    /// Optional per-state weights (e.g. visit counts, ≥ 0, one per row): the quantile gap is
+    /// then the weighted quantile, and states of weight 0 are left out of every aggregate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<Vec<f64>>,
 }
 
 /// What an accepted batch did.
@@ -90,6 +100,9 @@ pub struct IngestOutcome {
     pub updates: u64,
     pub holds: u64,
     pub schedule: Schedule,
+    /// What the batch's snapshot measured, when it carried one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub snapshot: Option<SnapshotReading>,
     /// Wall time of each tick evaluated, for the `tick_duration_seconds` histogram.
     #[serde(skip)]
     pub tick_seconds: Vec<f64>,
@@ -102,7 +115,18 @@ pub struct SnapshotOutcome {
     pub gap: f64,
     /// The kink indicator for this snapshot alone.
     pub kink: bool,
+    /// The tick at which this snapshot's gap counts.
+    pub tick: u64,
     pub schedule: Schedule,
+}
+
+/// The snapshot part of a combined request's answer.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq, ToSchema)]
+pub struct SnapshotReading {
+    pub gap: f64,
+    pub kink: bool,
+    /// The tick at which the gap counts (the tick the batch's last step closes).
+    pub tick: u64,
 }
 
 /// One line of `GET /v1/sessions`.
@@ -165,6 +189,9 @@ pub struct Session {
     /// (tick, ΔPL) at the ticks where ΔPL was defined, as far back as the curvature lag needs.
     pl_lag: VecDeque<(u64, f64)>,
     smoother: Smoother,
+    /// The `tracking` policy's drift signal (updated at every tick under every policy).
+    #[serde(default)]
+    tracker: Tracker,
     gap: Option<GapState>,
     /// Snapshots waiting for the tick that closes their period, by that tick.
     pending_gaps: BTreeMap<u64, GapState>,
@@ -179,6 +206,17 @@ pub struct Session {
     ticks_total: u64,
     updates_total: u64,
     holds_total: u64,
+}
+
+/// A combined request's snapshot errors name their field under `snapshot.`.
+fn in_snapshot(error: OnlineError) -> OnlineError {
+    match error {
+        OnlineError::InvalidInput { field, message } => OnlineError::InvalidInput {
+            field: format!("snapshot.{field}"),
+            message,
+        },
+        other => other,
+    }
 }
 
 pub(crate) fn now_ms() -> u64 {
@@ -206,7 +244,10 @@ impl Session {
     pub fn new(id: String, labels: BTreeMap<String, String>, config: SessionConfig) -> Self {
         let encoder = encoder_for(&config.features, config.seed);
         let width = encoder.as_ref().map_or(0, |e| e.spec.phi_dim());
-        let applied = schedule::compute_params(&config, &SmoothedProxies::default(), None);
+        let applied = match config.policy {
+            Policy::Paper => schedule::compute_params(&config, &SmoothedProxies::default(), None),
+            Policy::Tracking => tracking::base_params(&config),
+        };
         let now = now_ms();
         let mut session = Session {
             id,
@@ -221,6 +262,7 @@ impl Session {
             last_tick: 0,
             pl_lag: VecDeque::new(),
             smoother: Smoother::default(),
+            tracker: Tracker::default(),
             gap: None,
             pending_gaps: BTreeMap::new(),
             raw: RawProxies::default(),
@@ -244,6 +286,7 @@ impl Session {
                 proxies: ProxyReport {
                     raw: RawProxies::default(),
                     smoothed: SmoothedProxies::default(),
+                    drift: Default::default(),
                 },
                 geometric_load: 0.0,
                 regime: schedule::Regime::Stationary,
@@ -292,9 +335,73 @@ impl Session {
 
     /// Validate the whole batch, then apply it, evaluating every tick it crosses.
     /// On error the session is exactly as it was.
-    pub fn ingest(&mut self, batch: TransitionBatch) -> Result<IngestOutcome> {
+    pub fn ingest(&mut self, mut batch: TransitionBatch) -> Result<IngestOutcome> {
+        let snapshot = batch.snapshot.take();
         let prepared = batch::prepare(batch, &self.config, self.encoder.as_ref(), self.position())?;
-        Ok(self.apply(prepared))
+        let Some(snapshot) = snapshot else {
+            return Ok(self.apply(prepared));
+        };
+        // Validate the snapshot too before anything is applied; it is taken at the last step.
+        let last = prepared.steps.last().copied().unwrap_or(self.step);
+        let reading = gap::measure(&snapshot, &self.config).map_err(in_snapshot)?;
+        if let Some(t) = snapshot.t.filter(|&t| t != last) {
+            return Err(OnlineError::InvalidInput {
+                field: "snapshot.t".into(),
+                message: format!(
+                    "a combined snapshot is taken at the batch's last step {last}, got t = {t} \
+                     (omit t, or post it to /q-snapshots)"
+                ),
+            });
+        }
+        // The tick that closes the last step's period, unless it was evaluated already (a batch
+        // whose steps all equal the evaluated tick): then the next one.
+        let h = self.config.h;
+        let tick = (last.div_ceil(h) * h).max(self.last_tick + h);
+        self.check_pending_room(tick)?;
+        self.record_gap(tick, reading, last);
+        let mut outcome = self.apply(prepared);
+        outcome.snapshot = Some(SnapshotReading {
+            gap: reading.gap,
+            kink: reading.gap <= self.kink_threshold(reading.scale),
+            tick,
+        });
+        Ok(outcome)
+    }
+
+    /// Refuse a snapshot for a new future period past the cap (before anything is applied).
+    fn check_pending_room(&self, tick: u64) -> Result<()> {
+        if !self.pending_gaps.contains_key(&tick) && self.pending_gaps.len() >= MAX_PENDING_PERIODS
+        {
+            return Err(OnlineError::InvalidInput {
+                field: "t".into(),
+                message: format!(
+                    "snapshots are pending for {MAX_PENDING_PERIODS} future periods already"
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Keep the smallest gap of the period that `tick` closes.
+    fn record_gap(&mut self, tick: u64, reading: gap::GapReading, t: u64) {
+        let entry = self.pending_gaps.entry(tick).or_insert(GapState {
+            gap: reading.gap,
+            scale: reading.scale,
+            step: t,
+        });
+        if reading.gap < entry.gap {
+            entry.gap = reading.gap;
+            entry.scale = reading.scale;
+        }
+        entry.step = entry.step.max(t);
+        self.snapshots_total += 1;
+    }
+
+    fn kink_threshold(&self, scale: f64) -> f64 {
+        match self.config.gap_scale {
+            GapScale::Absolute => self.config.gap_epsilon,
+            GapScale::Relative => self.config.gap_epsilon * scale,
+        }
     }
 
     fn apply(&mut self, p: Prepared) -> IngestOutcome {
@@ -341,6 +448,7 @@ impl Session {
             updates: self.updates_total - updates0,
             holds: self.holds_total - holds0,
             schedule: self.schedule.clone(),
+            snapshot: None,
             tick_seconds,
         }
     }
@@ -383,6 +491,9 @@ impl Session {
             dp.push(d.dp);
             w.push(d.visits);
         }
+        let windows = &self.windows;
+        self.tracker
+            .update(keys.iter().map(|&k| windows.key_stats(k)), &self.config);
         let c = &self.config;
         (
             aggregate(&mut dr, &w, c.key_aggregate, c.key_quantile),
@@ -450,9 +561,24 @@ impl Session {
             kink,
         };
         let x = self.smoother.update(pl, curv, kink, &c);
-        let applied = self.smoother.passes_hysteresis(&c);
+        let applied = match c.policy {
+            Policy::Paper => {
+                let applied = self.smoother.passes_hysteresis(&c);
+                if applied {
+                    self.applied = schedule::compute_params(&c, &x, self.gap.map(|g| g.gap));
+                }
+                applied
+            }
+            Policy::Tracking => {
+                let target = tracking::target_params(&c, &self.tracker.signal);
+                let applied = tracking::should_apply(&c, &self.applied, &target);
+                if applied {
+                    self.applied = target;
+                }
+                applied
+            }
+        };
         if applied {
-            self.applied = schedule::compute_params(&c, &x, self.gap.map(|g| g.gap));
             self.version += 1;
             self.updates_total += 1;
         } else {
@@ -493,10 +619,14 @@ impl Session {
             proxies: ProxyReport {
                 raw: self.raw.clone(),
                 smoothed: x.clone(),
+                drift: self.tracker.signal.clone(),
             },
             geometric_load: schedule::geometric_load(c, x, gap),
             regime: schedule::regime(c, x),
-            warming_up: self.smoother.norm_pl.count == 0 || self.smoother.warming_up(c),
+            warming_up: match c.policy {
+                Policy::Paper => self.smoother.norm_pl.count == 0 || self.smoother.warming_up(c),
+                Policy::Tracking => self.tracker.defined == 0,
+            },
             gap_age: self.gap.map(|g| step.saturating_sub(g.step)),
         }
     }
@@ -526,34 +656,13 @@ impl Session {
         }
         let h = self.config.h;
         let tick = (t.div_ceil(h) * h).max(self.last_tick + h);
-        if !self.pending_gaps.contains_key(&tick) && self.pending_gaps.len() >= MAX_PENDING_PERIODS
-        {
-            return Err(OnlineError::InvalidInput {
-                field: "t".into(),
-                message: format!(
-                    "snapshots are pending for {MAX_PENDING_PERIODS} future periods already"
-                ),
-            });
-        }
-        let entry = self.pending_gaps.entry(tick).or_insert(GapState {
-            gap: reading.gap,
-            scale: reading.scale,
-            step: t,
-        });
-        if reading.gap < entry.gap {
-            entry.gap = reading.gap;
-            entry.scale = reading.scale;
-        }
-        entry.step = entry.step.max(t);
-        self.snapshots_total += 1;
+        self.check_pending_room(tick)?;
+        self.record_gap(tick, reading, t);
         self.last_activity_ms = now_ms();
-        let threshold = match self.config.gap_scale {
-            GapScale::Absolute => self.config.gap_epsilon,
-            GapScale::Relative => self.config.gap_epsilon * reading.scale,
-        };
         Ok(SnapshotOutcome {
             gap: reading.gap,
-            kink: reading.gap <= threshold,
+            kink: reading.gap <= self.kink_threshold(reading.scale),
+            tick,
             schedule: self.schedule.clone(),
         })
     }

@@ -46,6 +46,24 @@ pub struct NextAcc {
     pub c: [u64; 2],
 }
 
+/// One key's sample moments in the recent (R) and old (O) windows.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KeyStats {
+    pub n_r: f64,
+    pub n_o: f64,
+    /// Mean reward per window.
+    pub mean_r: f64,
+    pub mean_o: f64,
+    /// Unbiased sample variance of the reward per window (0 below two samples).
+    pub var_r: f64,
+    pub var_o: f64,
+    /// ‖μ_R − μ_O‖² of the mean next-state features.
+    pub dp2: f64,
+    /// Trace of the sample covariance of φ(s') per window.
+    pub tr_r: f64,
+    pub tr_o: f64,
+}
+
 /// One key's drift between the windows, as the estimator reads it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct KeyDrift {
@@ -459,13 +477,12 @@ impl Windows {
         out
     }
 
-    /// The drift of one key between the windows (SPEC §1.3, `drift_estimator`).
-    pub fn key_drift(&self, k: u32, debiased: bool) -> KeyDrift {
+    /// The raw moments of one key in both windows: what every drift estimator reads.
+    pub fn key_stats(&self, k: u32) -> KeyStats {
         let acc = &self.accs[k as usize];
         let (n_r, n_o) = (acc.n[RECENT] as f64, acc.n[OLD] as f64);
         let mean_r = acc.sum_r[RECENT] / n_r;
         let mean_o = acc.sum_r[OLD] / n_o;
-        let d = mean_r - mean_o;
         // ‖μ_R − μ_O‖² and the traces of the per-window covariances of φ.
         let (dp2, tr_r, tr_o) = if self.tabular {
             // ‖μ_R − μ_O‖² = (Σc_R²·n_O² − 2Σc_R·c_O·n_R·n_O + Σc_O²·n_R²) / (n_R²·n_O²): the
@@ -525,28 +542,46 @@ impl Windows {
                 tr(n_o, acc.sum_phi2[OLD], mo2),
             )
         };
-        let dp2 = dp2.max(0.0);
+        let var = |n: f64, s: f64, ss: f64| {
+            if n >= 2.0 {
+                ((ss - s * s / n) / (n - 1.0)).max(0.0)
+            } else {
+                0.0
+            }
+        };
+        KeyStats {
+            n_r,
+            n_o,
+            mean_r,
+            mean_o,
+            var_r: var(n_r, acc.sum_r[RECENT], acc.sum_rr[RECENT]),
+            var_o: var(n_o, acc.sum_r[OLD], acc.sum_rr[OLD]),
+            dp2: dp2.max(0.0),
+            tr_r,
+            tr_o,
+        }
+    }
+
+    /// The drift of one key between the windows (SPEC §1.3, `drift_estimator`).
+    pub fn key_drift(&self, k: u32, debiased: bool) -> KeyDrift {
+        let st = self.key_stats(k);
+        let d = st.mean_r - st.mean_o;
         let (dr, dp) = if debiased {
-            let var = |n: f64, s: f64, ss: f64| {
-                if n >= 2.0 {
-                    ((ss - s * s / n) / (n - 1.0)).max(0.0)
-                } else {
-                    0.0
-                }
-            };
-            let v_r = var(n_r, acc.sum_r[RECENT], acc.sum_rr[RECENT]);
-            let v_o = var(n_o, acc.sum_r[OLD], acc.sum_rr[OLD]);
             (
-                (d * d - v_r / n_r - v_o / n_o).max(0.0).sqrt(),
-                (dp2 - tr_r / n_r - tr_o / n_o).max(0.0).sqrt(),
+                (d * d - st.var_r / st.n_r - st.var_o / st.n_o)
+                    .max(0.0)
+                    .sqrt(),
+                (st.dp2 - st.tr_r / st.n_r - st.tr_o / st.n_o)
+                    .max(0.0)
+                    .sqrt(),
             )
         } else {
-            (d.abs(), dp2.sqrt())
+            (d.abs(), st.dp2.sqrt())
         };
         KeyDrift {
             dr,
             dp,
-            visits: n_r + n_o,
+            visits: st.n_r + st.n_o,
         }
     }
 }

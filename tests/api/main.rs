@@ -10,3 +10,4 @@ mod proto;
 mod proxies;
 mod sessions;
 mod streams;
+mod tracking;

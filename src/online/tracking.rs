@@ -1,0 +1,339 @@
+//! The `tracking` drift-response policy (docs/tracking.md): a unitless drift signal read
+//! against its own sampling noise, a dead band that leaves the schedule exactly at base while
+//! the signal is within that noise, and a step size taken from classical tracking theory inside
+//! a fixed safe range around the trainer's base.
+//!
+//! Signal. For every eligible key k the windows give the change of its mean reward
+//! d = r̄_R − r̄_O and the variance of that change s² = s²_R/n_R + s²_O/n_O. The ratio
+//! q = d²/s² has no units: rewards scaled by c or shifted by b leave it unchanged. Under a
+//! stationary stream q follows (approximately, by the CLT on the window means) an F(1, ν)
+//! law with ν = n_R + n_O − 2, whose mean and variance are known, so
+//!   z = Σ_k (q_k − E q) / √(Σ_k Var q)
+//! is the excess of drift over noise in units of its own null standard deviation. The same is
+//! done for the next-state features with ‖μ_R − μ_O‖² against tr Σ_R/n_R + tr Σ_O/n_O (there
+//! the F(1, ν) variance over-states the null variance of a multi-dimensional φ, so that part is
+//! conservative). The tick's z is the larger of the two.
+//!
+//! Magnitude. Per visit the key's mean moves by v = d/n̄ (n̄ visits per window separate the
+//! windows' centres); its unbiased square is max(0, d² − s²)/n̄². Pooled over keys by visits
+//! against the pooled per-sample variance σ² this is ρ = v²/σ², again unitless, and the gain of
+//! a constant-gain tracker that balances lag against noise is g = (4ρ)^{1/3} (SPEC §1.5).
+//!
+//! Response. While the smoothed z̃ is below `drift_z_on` (and, once on, until it falls below
+//! `drift_z_off`) every parameter is exactly its base. Otherwise η = clip(κ·g̃, η_min, η_max)
+//! with the bounds derived from the base (η0 and `eta_range`·η0 by default), and the budget B
+//! follows the same multiplier; ν, λ and the depth D stay at base, so no two responses can
+//! compound (a larger step with a heavier regulariser diverged when measured).
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::online::config::SessionConfig;
+use crate::online::schedule::Params;
+use crate::online::window::KeyStats;
+
+/// Keys whose windows give fewer degrees of freedom have no finite F variance (ν > 4).
+const MIN_DOF: f64 = 5.0;
+/// One key's standardised drift is capped, so one deterministic key that moved cannot make the
+/// statistic infinite (it still reads as overwhelming evidence).
+const MAX_KEY_RATIO: f64 = 1e4;
+/// A window variance this small against the key's own mean² counts as a deterministic reward.
+const DETERMINISTIC: f64 = 1e-12;
+
+/// What the tracking signal read at one tick (all unitless).
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq, ToSchema)]
+pub struct DriftSignal {
+    /// Drift evidence at this tick in null standard deviations (max of the two parts); null
+    /// without an eligible key.
+    pub z: Option<f64>,
+    pub z_reward: Option<f64>,
+    pub z_transition: Option<f64>,
+    /// ρ = (drift per visit)² / per-sample variance at this tick.
+    pub ratio: Option<f64>,
+    /// The EMA of z and of ρ over the ticks where they were defined.
+    pub smoothed_z: f64,
+    pub smoothed_ratio: f64,
+    /// Tracking gain (4ρ̃)^{1/3}, capped at 1.
+    pub gain: f64,
+    /// Whether the dead band has been left (the schedule then tracks the drift).
+    pub detected: bool,
+    /// Keys that entered the statistic.
+    pub keys: u64,
+}
+
+/// One part (reward or transitions) of the statistic, accumulated over keys.
+#[derive(Default)]
+struct Part {
+    excess: f64,
+    null_var: f64,
+    keys: u64,
+    /// Σ w·max(0, D − s²)/n̄² and Σ w·σ² for ρ.
+    drift2: f64,
+    noise: f64,
+}
+
+/// One key's squared change `d2` with its variance `s2`, the per-sample variance `sigma2`, and
+/// `scale2`, the key's own squared level against which a variance counts as zero.
+struct Change {
+    d2: f64,
+    s2: f64,
+    sigma2: f64,
+    scale2: f64,
+}
+
+impl Part {
+    /// Add a key with `dof` degrees of freedom, `nbar` visits per window and weight `w`.
+    fn add(&mut self, change: Change, dof: f64, nbar: f64, w: f64) {
+        let Change {
+            d2,
+            s2,
+            sigma2,
+            scale2,
+        } = change;
+        let tiny = DETERMINISTIC * scale2.max(f64::MIN_POSITIVE);
+        let q = if s2 > tiny {
+            (d2 / s2).min(MAX_KEY_RATIO)
+        } else if d2 > tiny {
+            MAX_KEY_RATIO
+        } else {
+            // Deterministic and unchanged: no information either way.
+            return;
+        };
+        // F(1, ν): mean ν/(ν−2), variance 2ν²(ν−1)/((ν−2)²(ν−4)).
+        let mean = dof / (dof - 2.0);
+        let var = 2.0 * dof * dof * (dof - 1.0) / ((dof - 2.0) * (dof - 2.0) * (dof - 4.0));
+        self.excess += q - mean;
+        self.null_var += var;
+        self.keys += 1;
+        self.drift2 += w * (d2 - s2).max(0.0) / (nbar * nbar);
+        self.noise += w * sigma2;
+    }
+
+    fn z(&self) -> Option<f64> {
+        (self.keys > 0).then(|| self.excess / self.null_var.sqrt())
+    }
+
+    fn ratio(&self) -> Option<f64> {
+        if self.keys == 0 {
+            None
+        } else if self.noise > 0.0 {
+            Some(self.drift2 / self.noise)
+        } else if self.drift2 > 0.0 {
+            Some(f64::INFINITY)
+        } else {
+            Some(0.0)
+        }
+    }
+}
+
+/// z and ρ of both parts at one tick, before smoothing.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Reading {
+    pub z_reward: Option<f64>,
+    pub z_transition: Option<f64>,
+    pub ratio_reward: Option<f64>,
+    pub ratio_transition: Option<f64>,
+    pub keys: u64,
+}
+
+/// z and ρ at one tick from the eligible keys' moments (both parts; the caller smooths).
+pub fn measure(keys: impl IntoIterator<Item = KeyStats>) -> Reading {
+    let (mut reward, mut transition) = (Part::default(), Part::default());
+    for st in keys {
+        let dof = st.n_r + st.n_o - 2.0;
+        if dof < MIN_DOF || st.n_r < 2.0 || st.n_o < 2.0 {
+            continue;
+        }
+        let nbar = 0.5 * (st.n_r + st.n_o);
+        let w = st.n_r + st.n_o;
+        let d = st.mean_r - st.mean_o;
+        let pooled = ((st.n_r - 1.0) * st.var_r + (st.n_o - 1.0) * st.var_o) / dof;
+        let level = st.mean_r.abs().max(st.mean_o.abs());
+        let reward_change = Change {
+            d2: d * d,
+            s2: st.var_r / st.n_r + st.var_o / st.n_o,
+            sigma2: pooled,
+            scale2: level * level,
+        };
+        reward.add(reward_change, dof, nbar, w);
+        // φ rows are one-hot or sent features; 1 is their scale for the deterministic test.
+        let transition_change = Change {
+            d2: st.dp2,
+            s2: st.tr_r / st.n_r + st.tr_o / st.n_o,
+            sigma2: ((st.n_r - 1.0) * st.tr_r + (st.n_o - 1.0) * st.tr_o) / dof,
+            scale2: 1.0,
+        };
+        transition.add(transition_change, dof, nbar, w);
+    }
+    Reading {
+        z_reward: reward.z(),
+        z_transition: transition.z(),
+        ratio_reward: reward.ratio(),
+        ratio_transition: transition.ratio(),
+        keys: reward.keys.max(transition.keys),
+    }
+}
+
+/// The policy's state across ticks: plain data, like the rest of the session.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct Tracker {
+    pub signal: DriftSignal,
+    /// Ticks at which z was defined.
+    pub defined: u64,
+}
+
+fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.max(b)),
+        (a, None) => a,
+        (None, b) => b,
+    }
+}
+
+impl Tracker {
+    /// Update the signal with a tick's keys and return it.
+    pub fn update(
+        &mut self,
+        keys: impl IntoIterator<Item = KeyStats>,
+        config: &SessionConfig,
+    ) -> &DriftSignal {
+        let r = measure(keys);
+        let beta = config.drift_beta;
+        let s = &mut self.signal;
+        s.keys = r.keys;
+        s.z_reward = r.z_reward;
+        s.z_transition = r.z_transition;
+        s.z = max_opt(r.z_reward, r.z_transition);
+        s.ratio = max_opt(r.ratio_reward, r.ratio_transition);
+        if let Some(z) = s.z {
+            // The first defined tick starts the EMA at its value rather than at 0, so that a
+            // stream that drifts from the start is not held back by an arbitrary prior.
+            s.smoothed_z = if self.defined == 0 {
+                z
+            } else {
+                beta * s.smoothed_z + (1.0 - beta) * z
+            };
+            self.defined += 1;
+        }
+        if let Some(rho) = s.ratio {
+            // ρ = ∞ (a deterministic reward that moved) reads as the largest gain.
+            let rho = rho.min(1e6);
+            s.smoothed_ratio = if self.defined <= 1 {
+                rho
+            } else {
+                beta * s.smoothed_ratio + (1.0 - beta) * rho
+            };
+        }
+        s.gain = (4.0 * s.smoothed_ratio).cbrt().min(1.0);
+        s.detected = if s.detected {
+            s.smoothed_z >= config.drift_z_off
+        } else {
+            s.smoothed_z >= config.drift_z_on
+        };
+        &self.signal
+    }
+}
+
+/// The parameters the policy asks for: base while the dead band holds, otherwise η from the
+/// tracking gain inside its bounds and the budget scaled by the same multiplier.
+pub fn target_params(config: &SessionConfig, signal: &DriftSignal) -> Params {
+    let c = config;
+    let base = base_params(c);
+    if !signal.detected {
+        return base;
+    }
+    // A per-visit gain above 1 overshoots every target, so the tracking step never asks for one.
+    let eta = (c.kappa * signal.gain).min(1.0).clamp(c.eta_min, c.eta_max);
+    let budget = (c.budget0 as f64 * eta / c.eta0)
+        .round()
+        .min(c.budget_max as f64) as u32;
+    Params {
+        eta,
+        budget,
+        ..base
+    }
+}
+
+/// Every parameter at its base value (inside its bounds, which validation guarantees).
+pub fn base_params(c: &SessionConfig) -> Params {
+    Params {
+        eta: c.eta0.clamp(c.eta_min, c.eta_max),
+        nu: c.nu0.clamp(c.nu_min, c.nu_max),
+        lambda: c.lambda0.min(c.lambda_max),
+        depth: c.depth0,
+        budget: c.budget0,
+    }
+}
+
+/// Whether `target` differs enough from the applied parameters to change the schedule: any
+/// return to base, or η moved by at least the relative `eta_hysteresis`.
+pub fn should_apply(config: &SessionConfig, applied: &Params, target: &Params) -> bool {
+    if target == applied {
+        return false;
+    }
+    let base = base_params(config);
+    if *target == base || *applied == base {
+        return true;
+    }
+    (target.eta / applied.eta).ln().abs() >= (1.0 + config.eta_hysteresis).ln()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stats(n: f64, mean_r: f64, mean_o: f64, var: f64) -> KeyStats {
+        KeyStats {
+            n_r: n,
+            n_o: n,
+            mean_r,
+            mean_o,
+            var_r: var,
+            var_o: var,
+            dp2: 0.0,
+            tr_r: 0.0,
+            tr_o: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_statistic_matches_a_hand_computation() {
+        // Two keys, n = 10 per window (ν = 18): d = 1 and 0, s² = 2·1/10 = 0.2.
+        let r = measure([stats(10.0, 1.0, 0.0, 1.0), stats(10.0, 0.5, 0.5, 1.0)]);
+        let (z_r, z_p, rho_r, keys) = (r.z_reward, r.z_transition, r.ratio_reward, r.keys);
+        let mean: f64 = 18.0 / 16.0;
+        let var: f64 = 2.0 * 324.0 * 17.0 / (256.0 * 14.0);
+        let z = ((5.0 - mean) + (0.0 - mean)) / (2.0 * var).sqrt();
+        assert!((z_r.unwrap() - z).abs() < 1e-12);
+        // Deterministic, unchanged next states carry no information.
+        assert_eq!(z_p, None);
+        assert_eq!(keys, 2);
+        // ρ = 20·(1 − 0.2)/100 / (20·1 + 20·1).
+        assert!((rho_r.unwrap() - 20.0 * 0.8 / 100.0 / 40.0).abs() < 1e-15);
+    }
+
+    #[test]
+    fn scaling_and_shifting_rewards_leave_the_signal_unchanged() {
+        let base = [stats(12.0, 1.0, 0.3, 0.8), stats(9.0, -0.2, 0.1, 2.0)];
+        let moved = base.map(|s| KeyStats {
+            mean_r: 100.0 * s.mean_r - 7.0,
+            mean_o: 100.0 * s.mean_o - 7.0,
+            var_r: 1e4 * s.var_r,
+            var_o: 1e4 * s.var_o,
+            ..s
+        });
+        let a = measure(base);
+        let b = measure(moved);
+        assert!((a.z_reward.unwrap() - b.z_reward.unwrap()).abs() < 1e-9);
+        assert!((a.ratio_reward.unwrap() - b.ratio_reward.unwrap()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_deterministic_reward_that_moved_is_overwhelming_evidence() {
+        let r = measure([stats(10.0, -1.0, -100.0, 0.0)]);
+        assert!(r.z_reward.unwrap() > 100.0);
+        assert_eq!(r.ratio_reward, Some(f64::INFINITY));
+        // And one that did not move is no evidence at all.
+        assert_eq!(measure([stats(10.0, -1.0, -1.0, 0.0)]).z_reward, None);
+    }
+}
