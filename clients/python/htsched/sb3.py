@@ -41,7 +41,8 @@ Outages. Connection failures, timeouts, 5xx, 429 and a vanished session (404) ne
 training: the last good schedule stays in force, one :class:`~htsched.torch.ServiceOutageWarning`
 is emitted per outage, :attr:`HTSchedCallback.failures` counts failed requests and
 :attr:`HTSchedCallback.dropped` the transitions they carried, and the next attempt waits
-``update_every × 2^k`` steps (k failures in a row, capped). A batch whose request may have been
+``update_every × 2^k`` steps (k failures in a row, capped; what arrived meanwhile goes with that
+attempt, at most ``max_batch`` transitions a request). A batch whose request may have been
 applied is never resent (explicit steps make a resend detectable, not necessary). Divergent Q
 values (non-finite or ``|Q| > 1e100``) are not sent: the batch goes without its snapshot and a
 :class:`DivergentQWarning` is emitted. Other refusals (400, 409, 413, 422) are bugs in the data
@@ -134,6 +135,8 @@ class HTSchedCallback(BaseCallback):
         apply: which of ``"eta"``, ``"nu"`` follow the schedule.
         session_id, labels: for the session to create.
         max_backoff_exp: cap on the back-off exponent while the service is unreachable.
+        max_batch: most transitions per request (default ``8 × update_every``): the
+            transitions held back during an outage go in several requests.
         verbose: SB3's verbosity (1 prints each applied schedule version).
 
     Attributes:
@@ -160,6 +163,7 @@ class HTSchedCallback(BaseCallback):
         session_id: Optional[str] = None,
         labels: Optional[Mapping[str, str]] = None,
         max_backoff_exp: int = 6,
+        max_batch: Optional[int] = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
@@ -186,6 +190,7 @@ class HTSchedCallback(BaseCallback):
         self.session_id = session_id
         self.labels = None if labels is None else dict(labels)
         self.max_backoff_exp = int(max_backoff_exp)
+        self.max_batch = None if max_batch is None else max(1, int(max_batch))
 
         self.schedule: Optional[Dict[str, Any]] = None
         self.multipliers: Dict[str, float] = {"eta": 1.0, "nu": 1.0, "lambda": 1.0}
@@ -440,13 +445,26 @@ class HTSchedCallback(BaseCallback):
             batch = {"t": cols["t"], "state": cols["obs"].reshape(n, -1).astype(np.float64),
                      "a": cols["a"], "r": cols["r"],
                      "phi_next": cols["next"].reshape(n, -1).astype(np.float64)}
-        session = self.session
+        # after an outage the held transitions may be many: at most `max_batch` rows a request
+        # (the snapshot goes with the last one); after a failure the rest is dropped
+        cap = max(1, int(self.max_batch or 8 * int(self.update_every or DEFAULT_H)))
+        for start in range(0, n, cap):
+            chunk = {k: v[start:start + cap] for k, v in batch.items()}
+            last = start + cap >= n
+            if not self._post(chunk, q if last else None):
+                self.dropped += max(0, n - start - cap)
+                break
+        self._schedule_next()
+
+    def _post(self, batch: Dict[str, np.ndarray], q: Optional[np.ndarray]) -> bool:
+        """One batch (and the snapshot, combined when the server knows the field); False when
+        the service could not be reached."""
+        session, n = self.session, len(batch["r"])
         if q is not None and self.combined_snapshots:
             try:
-                self._call(lambda: session.post_transitions(
-                    **batch, snapshot={"q": q}, on_invalid="skip"), n=n, reraise_snapshot=True)
-                self._schedule_next()
-                return
+                return self._call(lambda: session.post_transitions(
+                    **batch, snapshot={"q": q}, on_invalid="skip"), n=n,
+                    reraise_snapshot=True) is not None
             except Unprocessable as exc:  # a server without the combined `snapshot` field
                 self.combined_snapshots = False
                 if self.verbose:
@@ -455,7 +473,7 @@ class HTSchedCallback(BaseCallback):
         if out is not None and q is not None:
             last_t = int(batch["t"][-1])
             self._call(lambda: session.post_q_snapshot(q, t=last_t, on_invalid="skip"), n=0)
-        self._schedule_next()
+        return out is not None
 
     def _schedule_next(self) -> None:
         every = int(self.update_every or DEFAULT_H)

@@ -250,3 +250,46 @@ def test_discrete_observations_use_a_tabular_session(client, callbacks):
     detail = cb.session.detail()
     assert "tabular" in detail["config"]["features"]
     assert detail["transitions_total"] == 300 and cb.failures == 0
+
+
+class FlakySession:
+    """A scripted stand-in for a session: the posts numbered in ``fail`` raise ConnectionFailed."""
+
+    def __init__(self, fail: set) -> None:
+        self.id = "flaky"
+        self.config = {"h": 50, "features": {"vector": {"dim": 4, "keying": {"simhash": 8}}}}
+        self.fail = fail
+        self.calls: List[Dict[str, Any]] = []
+        self.version = 0
+
+    def schedule(self) -> Dict[str, Any]:
+        return {"version": 0, "step": 0, "eta": LR, "nu": TAU,
+                "multipliers": {"eta": 1.0, "nu": 1.0, "lambda": 1.0}}
+
+    def post_transitions(self, **kwargs: Any) -> Dict[str, Any]:
+        self.calls.append(kwargs)
+        if len(self.calls) in self.fail:
+            raise htsched.ConnectionFailed("scripted outage", sent=True)
+        self.version += 1
+        return {"schedule": {"version": self.version, "step": int(kwargs["t"][-1]),
+                             "eta": LR / 2, "nu": TAU,
+                             "multipliers": {"eta": 0.5, "nu": 1.0, "lambda": 1.0}}}
+
+
+def test_held_transitions_go_in_bounded_requests_after_an_outage():
+    session = FlakySession(fail={2, 3, 4})
+    cb = HTSchedCallback(session, max_batch=200)
+    model = dqn(learning_starts=10_000)
+    with pytest.warns(ServiceOutageWarning):
+        model.learn(1_000, callback=cb)
+    sizes = [len(c["t"]) for c in session.calls]
+    # 50 sent; 50, 100, 200 lost while the back-off doubles; the next 400 in two requests
+    assert sizes[:6] == [50, 50, 100, 200, 200, 200]
+    assert max(sizes) <= 200
+    assert cb.failures == 3 and cb.outages == 1 and cb.dropped == 350
+    assert cb.sent + cb.dropped == 1_000
+    t = np.concatenate([c["t"] for c in session.calls])
+    assert np.array_equal(t, np.arange(1, 1_001)), "each step offered once, in order"
+    snap = [("snapshot" in c) for c in session.calls[4:6]]
+    assert snap == [False, True], "the snapshot rides on the last request"
+    assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(LR / 2)
