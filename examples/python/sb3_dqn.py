@@ -9,7 +9,7 @@ update keeps the scheduled value) and ν scales ``model.tau`` (soft target updat
 here, so ν means what it says). The pole's half-length is 0.5 m for the first 40 % of the run,
 then grows to 1.5 m by 70 %.
 
-    python examples/python/sb3_dqn.py --short        # 4k steps, ~10-20 s
+    python examples/python/sb3_dqn.py --short        # 3k steps, ~10-20 s
     python examples/python/sb3_dqn.py                # 50k steps, a few minutes
     python examples/python/sb3_dqn.py --url http://127.0.0.1:8080 --preset robust
 """
@@ -84,12 +84,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--short", action="store_true", help="a run of a few seconds")
     p.add_argument("--url", help="an htsched server (default: start one with ServerProcess)")
-    p.add_argument("--steps", type=int, help="environment steps (default 50k, --short 4k)")
+    p.add_argument("--steps", type=int, help="environment steps (default 50k, --short 3k)")
     p.add_argument("--preset", default="tracking", help="the session preset (default tracking)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    n_steps = args.steps or (4_000 if args.short else 50_000)
+    n_steps = args.steps or (3_000 if args.short else 50_000)
     h, w1 = (250, 500) if args.short else (500, 2000)
 
     pole = GrowingPole(gym.make("CartPole-v1"), n_steps)

@@ -9,7 +9,7 @@ observation, ``phi_next`` = the next observation; SPEC §1.2: never the network'
 and answers with the ``tracking`` preset: Adam's base lr at rest, up to 4× while drift is
 detected. ν stays at its base under that preset; with ``--preset robust`` or ``paper`` it moves.
 
-    python examples/python/torch_dqn.py --short        # 4k steps, ~10-20 s on one core
+    python examples/python/torch_dqn.py --short        # 3k steps, ~10-20 s on one core
     python examples/python/torch_dqn.py                # 40k steps, a few minutes
     python examples/python/torch_dqn.py --static       # the same learner at its base lr
 """
@@ -72,13 +72,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--short", action="store_true", help="a run of a few seconds")
     p.add_argument("--url", help="an htsched server (default: start one with ServerProcess)")
-    p.add_argument("--steps", type=int, help="environment steps (default 40k, --short 4k)")
+    p.add_argument("--steps", type=int, help="environment steps (default 40k, --short 3k)")
     p.add_argument("--preset", default="tracking", help="the session preset (default tracking)")
     p.add_argument("--static", action="store_true", help="no service: the base lr throughout")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    n_steps = args.steps or (4_000 if args.short else 40_000)
+    n_steps = args.steps or (3_000 if args.short else 40_000)
     h, w1 = (250, 500) if args.short else (500, 2000)
     learning_starts = 500 if args.short else 1_000
     rng = np.random.default_rng(args.seed)
