@@ -45,8 +45,8 @@ is emitted per outage, :attr:`HTSchedCallback.failures` counts failed requests a
 attempt, at most ``max_batch`` transitions a request). A batch whose request may have been
 applied is never resent (explicit steps make a resend detectable, not necessary). Divergent Q
 values (non-finite or ``|Q| > 1e100``) are not sent: the batch goes without its snapshot and a
-:class:`DivergentQWarning` is emitted. Other refusals (400, 409, 413, 422) are bugs in the data
-or the config and are raised.
+:class:`DivergentQWarning` is emitted (once per run of divergent snapshots). Other refusals
+(400, 409, 413, 422) are bugs in the data or the config and are raised.
 """
 
 from __future__ import annotations
@@ -215,6 +215,7 @@ class HTSchedCallback(BaseCallback):
         self._consecutive = 0
         self._lr: Optional[ScheduledLR] = None
         self._warned_buffer = False
+        self._q_divergent = False
 
     # -- set-up ------------------------------------------------------------------------------
 
@@ -418,13 +419,18 @@ class HTSchedCallback(BaseCallback):
         with th.no_grad():
             q = q_net(th.as_tensor(recent, device=self.model.device))
         q = q.detach().cpu().numpy().astype(np.float64).reshape(len(recent), -1)
-        if not np.all(np.isfinite(q)) or np.max(np.abs(q)) > Q_LIMIT:
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(q) | (np.abs(q) > Q_LIMIT)
+        if np.any(bad):
             self.skipped_snapshots += 1
-            bad = q[~np.isfinite(q) | (np.abs(q) > Q_LIMIT)]
-            warnings.warn(
-                f"htsched: divergent Q values (e.g. {bad.flat[0]!r}) at step {self._last_t}: "
-                "the snapshot is not sent; the transitions are", DivergentQWarning, stacklevel=4)
+            if not self._q_divergent:  # one warning per run of divergent snapshots
+                self._q_divergent = True
+                warnings.warn(
+                    f"htsched: divergent Q values (e.g. {q[bad].flat[0]!r}) at step "
+                    f"{self._last_t}: snapshots are not sent until Q is finite again; the "
+                    "transitions are", DivergentQWarning, stacklevel=4)
             return None
+        self._q_divergent = False
         return q
 
     def _flush(self) -> None:

@@ -221,8 +221,9 @@ def test_divergent_q_snapshots_are_skipped(client, callbacks):
 
     model = dqn(learning_starts=10_000)  # no gradient steps: only the snapshots diverge
     cb = callbacks(client, config=CONFIG)
-    with pytest.warns(DivergentQWarning):
+    with pytest.warns(DivergentQWarning) as caught:
         model.learn(500, callback=CallbackList([cb, Diverge()]))
+    assert len([w for w in caught if issubclass(w.category, DivergentQWarning)]) == 1
     # the batches ending at 50 … 250 carry a snapshot; those ending at 300 … 500 (sent after
     # the NaN) go without theirs
     assert cb.skipped_snapshots == 5
