@@ -18,8 +18,8 @@ environment step::
 What it sends. The replay buffer's *new* rows since the last call (SB3 stores a step's
 transition right after the callback's ``on_step``, so every row is read once, the circular
 buffer's wrap and several environments included): the observation as ``state``, the next
-observation as ``phi_next`` (raw observations — SPEC §1.2: never the network's hidden layer, which
-drifts while it learns), the action as integer ``a``, the reward ``r`` and an explicit step ``t``
+observation as ``phi_next`` (raw observations — SPEC §1.2: never the network's hidden layer,
+which drifts while it learns), the action as integer ``a``, the reward ``r`` and an explicit step ``t``
 per environment step (``num_timesteps`` counts them; with ``n_envs`` environments one
 ``env.step`` covers ``n_envs`` consecutive steps). Every ``update_every`` steps (default: the
 session's ``h``, so each batch ends on a tick) they go in one request together with a Q snapshot
@@ -184,7 +184,8 @@ class HTSchedCallback(BaseCallback):
                             f"{type(session_or_client).__name__}")
         self.config = dict(config or {})
         self.features = features
-        self.update_every: Optional[int] = None if update_every is None else max(1, int(update_every))
+        self.update_every: Optional[int] = (
+            None if update_every is None else max(1, int(update_every)))
         self.snapshot_states = max(0, int(snapshot_states))
         self.mode = mode
         self.session_id = session_id

@@ -161,8 +161,10 @@ def test_small_buffer_wraps_without_loss_or_duplicates(client, callbacks, optimi
         return rec
 
     env = make_vec_env("CartPole-v1", n_envs=2, seed=1, wrapper_class=wrap)
-    extra = {"optimize_memory_usage": True,
-             "replay_buffer_kwargs": {"handle_timeout_termination": False}} if optimize_memory else {}
+    extra = {}
+    if optimize_memory:
+        extra = {"optimize_memory_usage": True,
+                 "replay_buffer_kwargs": {"handle_timeout_termination": False}}
     model = dqn(env, buffer_size=60, learning_starts=100, **extra)
     session = RecordingSession(client.create_session(config=CONFIG | {
         "features": {"vector": {"dim": 4, "keying": {"simhash": 12}}}}))
