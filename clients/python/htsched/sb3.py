@@ -19,8 +19,8 @@ What it sends. The replay buffer's *new* rows since the last call (SB3 stores a 
 transition right after the callback's ``on_step``, so every row is read once, the circular
 buffer's wrap and several environments included): the observation as ``state``, the next
 observation as ``phi_next`` (raw observations — SPEC §1.2: never the network's hidden layer,
-which drifts while it learns), the action as integer ``a``, the reward ``r`` and an explicit step ``t``
-per environment step (``num_timesteps`` counts them; with ``n_envs`` environments one
+which drifts while it learns), the action as integer ``a``, the reward ``r`` and an explicit
+step ``t`` per environment step (``num_timesteps`` counts them; with ``n_envs`` environments one
 ``env.step`` covers ``n_envs`` consecutive steps). Every ``update_every`` steps (default: the
 session's ``h``, so each batch ends on a tick) they go in one request together with a Q snapshot
 (``q_net`` evaluated on the ``snapshot_states`` most recent observations). Box observations use
