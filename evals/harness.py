@@ -364,7 +364,8 @@ def pearson(x, y) -> float:
     return float(np.corrcoef(x, y)[0, 1])
 
 
-PROXIES = ["raw_pl", "raw_curv", "raw_kink", "smoothed_pl", "smoothed_curv", "smoothed_kink"]
+PROXIES = ["raw_pl", "raw_curv", "raw_kink", "smoothed_pl", "smoothed_curv", "smoothed_kink",
+           "raw_drift_z", "smoothed_drift_z"]
 
 
 def true_drift_series(td, hist_ticks) -> dict[str, np.ndarray]:

@@ -200,6 +200,12 @@ def flatten_history(entries: list[dict]) -> dict:
         for name in ("pl", "curv", "kink"):
             v = (prox.get("smoothed") or {}).get(name)
             out["smoothed_" + name].append(math.nan if v is None else float(v))
+        # The tracking signal (docs/tracking.md), reported under every preset.
+        drift = prox.get("drift") or {}
+        for key, name in (("raw_drift_z", "z"), ("smoothed_drift_z", "smoothed_z"),
+                          ("drift_detected", "detected")):
+            v = drift.get(name)
+            out.setdefault(key, []).append(math.nan if v is None else float(v))
     return out
 
 

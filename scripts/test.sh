@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The project's whole test suite (the README's test command; CI runs it after fmt and clippy).
+#   1. cargo test: unit, property and real-socket integration tests of the service;
+#   2. the Python client, its PyTorch integration and the evaluation suite's own tests (pytest),
+#      against the real server binary that step 1 built;
+#   3. the dashboards and alerts against a real Prometheus scraping a live server.
+# It installs what the Python and Prometheus tests need from the package registries.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+echo "== cargo test"
+cargo test
+
+echo "== Python test dependencies"
+python3 -m pip install --quiet --disable-pip-version-check -r scripts/requirements-test.txt
+python3 -m pip install --quiet --disable-pip-version-check -e ./clients/python
+
+echo "== pytest (client, integrations, evals)"
+# The debug binary from `cargo test` is the server under test (newer than any release build).
+export HTSCHED_BIN="$PWD/target/debug/htsched"
+python3 -m pytest -q clients/python/tests evals/tests evals/deep/tests
+
+echo "== Prometheus: dashboard queries and alert rules against a live server"
+bash deploy/test_prometheus.sh
