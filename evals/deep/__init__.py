@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .envs import BASE_SPEED_PATH, STATIONARY_FRAC
+from .envs import PATH_LENGTH, STATIONARY_FRAC
 
 __all__ = ["TASKS", "tune_grid", "run_episode_task", "session_config"]
 
@@ -40,7 +40,7 @@ TASKS: dict[str, dict] = {
         "steps": 40_000,
         "quick_steps": 5_000,
         "stationary_frac": STATIONARY_FRAC,
-        "drift_path_length": BASE_SPEED_PATH,
+        "drift_path_length": PATH_LENGTH["cartpole"],
         "max_episode_steps": 500,
         "keying": {"simhash": 8},
         "obs_scale": [2.4, 3.0, 0.21, 3.0],
@@ -58,7 +58,7 @@ TASKS: dict[str, dict] = {
         "steps": 40_000,
         "quick_steps": 5_000,
         "stationary_frac": STATIONARY_FRAC,
-        "drift_path_length": BASE_SPEED_PATH,
+        "drift_path_length": PATH_LENGTH["acrobot"],
         "max_episode_steps": 500,
         "keying": {"simhash": 10},
         "obs_scale": [1.0, 1.0, 1.0, 1.0, 4 * math.pi, 9 * math.pi],

@@ -30,8 +30,12 @@ BASE_SPEED_PATH = 6.0
 
 
 def drift_path(seed: int, n_steps: int, drifting: bool = True,
-               stationary_frac: float = STATIONARY_FRAC) -> tuple[np.ndarray, np.ndarray]:
-    """(z, speed) per global step 1..n_steps (index 0 = step 1), both float64 arrays."""
+               stationary_frac: float = STATIONARY_FRAC,
+               path_length: float = BASE_SPEED_PATH) -> tuple[np.ndarray, np.ndarray]:
+    """(z, speed) per global step 1..n_steps (index 0 = step 1), both float64 arrays.
+
+    ``path_length`` sets the base speed (``path_length / drift steps``): z travels about
+    0.85 × ``path_length`` over the drift phase."""
     z = np.zeros(n_steps)
     v = np.zeros(n_steps)
     if not drifting:
@@ -41,7 +45,7 @@ def drift_path(seed: int, n_steps: int, drifting: bool = True,
     n_drift = n_steps - t0
     if n_drift <= 0:
         return z, v
-    base = BASE_SPEED_PATH / n_drift
+    base = path_length / n_drift
     t = t0
     while t < n_steps:
         seg = int(rng.integers(max(1, int(0.04 * n_steps)), max(2, int(0.12 * n_steps)) + 1))
@@ -125,6 +129,9 @@ OBS_SCALE = {
     "acrobot": np.array([1.0, 1.0, 1.0, 1.0, 4 * math.pi, 9 * math.pi]),
 }
 GYM_ID = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1"}
+# CartPole's learner re-adapts fast: at path 6 a static learner at its best lr lost only ≈ 3 % of
+# its area to the drift (6 seeds); at 12 it lost 9–13 % (README).
+PATH_LENGTH = {"cartpole": 12.0, "acrobot": BASE_SPEED_PATH}
 APPLY = {"cartpole": apply_cartpole, "acrobot": apply_acrobot}
 PHYSICS = {"cartpole": cartpole_physics, "acrobot": acrobot_physics}
 
@@ -134,7 +141,7 @@ def make_env(task: str, seed: int, n_steps: int, drifting: bool = True,
     """The wrapped environment and the drift realisation (z, speed) per step.
 
     ``fixed_z`` (calibration only) holds the physics at that z for the whole run."""
-    z, v = drift_path(seed, n_steps, drifting)
+    z, v = drift_path(seed, n_steps, drifting, path_length=PATH_LENGTH[task])
     if fixed_z is not None:
         z, v = np.full(n_steps, float(fixed_z)), np.zeros(n_steps)
     env = gym.make(GYM_ID[task], max_episode_steps=max_episode_steps)

@@ -72,7 +72,7 @@ def grid(args) -> None:
     path = RESULTS / "grid.jsonl"
     for task in args.tasks:
         for base in tune_grid(task):
-            for drifting in (True, False):
+            for drifting in ((True,) if args.only_drifting else (True, False)):
                 for seed in args.seeds:
                     r = run_episode_task(task, None, base, seed, None, args.quick, drifting)
                     row = {"task": task, "drifting": drifting, "seed": seed, "quick": args.quick,
@@ -101,6 +101,16 @@ def summarise(args) -> None:
               f"{len(rs)} | {a.mean():8.1f}±{se(a):5.1f} | {f.mean():8.1f}±{se(f):5.1f} | "
               + " ".join(f"{x:7.1f}" for x in np.nanmean(q, axis=0))
               + f" | {np.mean([r['cpu_s'] for r in rs]):.1f}")
+    print("\npaired by seed, drifting − stationary (area): mean ± se, seeds worse under drift")
+    for key in sorted(by):
+        if not key[3]:
+            continue
+        stat = {r["seed"]: r for r in by.get((key[0], key[1], key[2], False, key[4]), [])}
+        d = np.array([r["area"] - stat[r["seed"]]["area"] for r in by[key] if r["seed"] in stat])
+        s = np.array([stat[r["seed"]]["area"] for r in by[key] if r["seed"] in stat])
+        if len(d):
+            print(f"{key[0]} {key[1]:g}: {d.mean():+7.1f} ± {d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float('nan'):5.1f}"
+                  f"  ({100 * d.mean() / abs(s.mean()):+.0f} % of |stationary|), {int((d < 0).sum())}/{len(d)} worse")
 
 
 def main() -> None:
@@ -110,6 +120,8 @@ def main() -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--only-drifting", action="store_true",
+                   help="grid: only the drifting runs (the stationary ones do not depend on the drift)")
     args = p.parse_args()
     {"timing": timing, "grid": grid, "summary": summarise}[args.what](args)
 
