@@ -8,8 +8,9 @@ for every global step ``t`` (not reset between episodes):
   length (4–12 % of the run each); each segment has its own speed, log-uniform in
   [0.25, 2.5] × ``base_speed`` with a random sign; ``z`` integrates the speed and reflects at ±1.
 
-The realisation depends only on ``(seed, n_steps)`` (its own ``numpy`` generator), so runs of
-different methods with the same seed see exactly the same physics at the same step.
+The realisation depends only on ``(seed, n_steps)`` and the task's path length (its own
+``numpy`` generator), so runs of different methods with the same seed see exactly the same
+physics at the same step.
 
 ``DriftWrapper`` writes the task's physical parameters as a function of ``z[t]`` into the
 unwrapped environment before every step. ``drifting=False`` keeps ``z = 0`` (the initial physics)
@@ -72,10 +73,11 @@ def drift_path(seed: int, n_steps: int, drifting: bool = True,
 # The physics of each task as a function of z (z = 0 is gymnasium's default physics).
 #
 # Chosen by measurement (README): a DQN policy trained at z = 0 and then frozen keeps ≈ 500 on
-# CartPole under a wind of ±8 N, a pole mass ×10 or a push force ×0.3 … ×3, but falls to 66 at a
-# pole half-length of 1.0 and to 40 at 1.5: the pole length is the drift that forces relearning.
-# On Acrobot a frozen policy (an energy pump) shrugs off link masses, lengths and a bias torque;
-# what matters is the motor's strength, so Acrobot's drift is mostly a drift of difficulty.
+# CartPole under a pole mass ×0.3 … ×10, a push force ×0.3 … ×3 or a shorter pole, but falls to
+# 66 at a pole half-length of 1.0 and to 40 at 1.5: the pole length is the drift that forces
+# relearning. On Acrobot a frozen policy (an energy pump) shrugs off link masses, lengths and a
+# bias torque; what matters is the motor's strength, so Acrobot's drift is mostly a drift of
+# difficulty.
 
 CARTPOLE_LENGTH_RATIO = 3.0   # half-length 0.5·3^z: 0.17 … 1.5 m
 ACROBOT_TORQUE_EXP = -0.75    # motor torque 2^(-0.75z): 1.68 … 0.59 N·m
