@@ -137,18 +137,8 @@ pub fn certify_command(args: &CertifyArgs) -> CommandResult {
         Some(out) => {
             std::fs::write(out, json + "\n")
                 .map_err(|e| format!("cannot write {}: {e}", out.display()))?;
-            let s = &certificate.summary;
-            eprintln!(
-                "certificate written to {}: PL {:.4}, Curv {:.4}, {} kink(s), true drift {:.4}, \
-                 resolvent bound {:.4}, Theorem 4.4 bound {:.4}",
-                out.display(),
-                s.pl,
-                s.curv,
-                s.n_kinks,
-                s.true_drift,
-                s.resolvent_bound,
-                s.theorem_bound
-            );
+            eprintln!("certificate written to {}", out.display());
+            eprint!("{}", summary_screen(&certificate));
         }
         None => {
             let mut stdout = std::io::stdout().lock();
@@ -163,6 +153,73 @@ pub fn certify_command(args: &CertifyArgs) -> CommandResult {
         eprintln!("report written to {}", path.display());
     }
     Ok(())
+}
+
+/// One screen of what a certificate says: the path, the drift and its three bounds, the kinks and
+/// the first origin's tubes (the JSON and the report have the rest).
+pub fn summary_screen(c: &certify::output::Certificate) -> String {
+    use std::fmt::Write as _;
+    let (m, s) = (&c.meta, &c.summary);
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "  MDP      S = {}, A = {}, γ = {}, {} evaluation points, {:.0} ms, worst Bellman residual {:.1e}",
+        m.n_states,
+        m.n_actions,
+        m.gamma,
+        c.points.len(),
+        m.wall_ms,
+        m.max_bellman_residual
+    );
+    let _ = writeln!(
+        out,
+        "  path     PL {:.4}, Curv {:.4}, Φ {:.4}, regular fraction {:.3}, L_s {:.4}",
+        s.pl, s.curv, s.phi, s.regular_fraction, m.lipschitz_scale
+    );
+    let ratio = |bound: f64| {
+        if s.true_drift > 0.0 {
+            format!(" ({:.1}× the true drift)", bound / s.true_drift)
+        } else {
+            String::new()
+        }
+    };
+    let _ = writeln!(
+        out,
+        "  drift    true ‖Q*_end − Q*_start‖∞ {:.4}; ∫ speed {:.4}{}",
+        s.true_drift,
+        s.speed_integral,
+        ratio(s.speed_integral)
+    );
+    let _ = writeln!(
+        out,
+        "  bounds   resolvent {:.4}{}; Theorem 4.4 {:.4}{}",
+        s.resolvent_bound,
+        ratio(s.resolvent_bound),
+        s.theorem_bound,
+        ratio(s.theorem_bound)
+    );
+    let _ = writeln!(out, "  kinks    {}", s.n_kinks);
+    for k in c.kinks.iter().take(5) {
+        let _ = writeln!(
+            out,
+            "           τ = {:.6}: states {:?}, action {} → {}, Φ {:.4}",
+            k.tau, k.states, k.from_action, k.to_action, k.phi
+        );
+    }
+    if c.kinks.len() > 5 {
+        let _ = writeln!(out, "           … {} more", c.kinks.len() - 5);
+    }
+    if let Some(first) = c.tubes.first() {
+        let _ = writeln!(out, "  tubes    at τ0 = {}:", first.origin);
+        for t in c.tubes.iter().filter(|t| t.origin == first.origin) {
+            let _ = writeln!(
+                out,
+                "           ε {} {:<11} [{:.4}, {:.4}], coverage {:.2}, efficiency {:.2}",
+                t.epsilon, t.order, t.lower, t.upper, t.coverage, t.efficiency
+            );
+        }
+    }
+    out
 }
 
 /// Engine progress onto an indicatif bar (or nowhere when standard error is not a terminal).
@@ -192,3 +249,25 @@ pub fn example_command(example: &ExampleCommand) -> CommandResult {
 
 /// What a command returns: errors are printed on standard error and the exit code is non-zero.
 pub type CommandResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_summary_screen_names_the_drift_its_bounds_and_every_kink_count() {
+        let path = certify::ring_example(RingRegime::Kink, 12, 5).expect("ring path");
+        let c = certify::certify(&path, &certify::NoProgress).expect("certificate");
+        let screen = summary_screen(&c);
+        assert!(
+            screen.contains(&format!("kinks    {}", c.summary.n_kinks)),
+            "{screen}"
+        );
+        assert!(screen.contains(&format!(
+            "true ‖Q*_end − Q*_start‖∞ {:.4}",
+            c.summary.true_drift
+        )));
+        assert!(screen.contains("Theorem 4.4"));
+        assert!(screen.lines().count() <= 24, "one screen:\n{screen}");
+    }
+}
