@@ -7,7 +7,9 @@
 //! arrives with step exactly T after tick T was evaluated counts from tick T + h on.
 //!
 //! Q snapshots count at the tick that closes their period (step in (T−h, T]); a snapshot whose
-//! step is at or before the last evaluated tick counts at the next tick.
+//! step is at or before the last evaluated tick counts at the next tick. A snapshot carried by a
+//! batch (taken at its last step) is registered before the batch is applied, so it counts at the
+//! tick that step closes even when the batch itself evaluates that tick.
 //!
 //! CONTRACT (skeleton): public types and method signatures are fixed; fields and methods may be
 //! added.
