@@ -329,6 +329,41 @@ mod tests {
     }
 
     #[test]
+    fn eta_moves_only_past_its_hysteresis_and_always_returns_to_base() {
+        let c = SessionConfig::resolve(
+            &serde_json::from_str(r#"{"preset":"tracking","eta0":0.1}"#).unwrap(),
+        )
+        .unwrap();
+        let base = base_params(&c);
+        let with_eta = |eta: f64| Params { eta, ..base };
+        let detected = |gain: f64| DriftSignal {
+            detected: true,
+            gain,
+            ..DriftSignal::default()
+        };
+        // Inside the band: exactly base, whatever the gain.
+        let quiet = DriftSignal {
+            gain: 0.9,
+            ..DriftSignal::default()
+        };
+        assert_eq!(target_params(&c, &quiet), base);
+        // κ·g = 3·0.05 = 0.15, inside [0.1, 0.4]; the budget follows the same multiplier.
+        let t = target_params(&c, &detected(0.05));
+        assert!((t.eta - 0.15).abs() < 1e-15);
+        assert_eq!(t.budget, 96);
+        assert_eq!(
+            (t.nu, t.lambda, t.depth),
+            (base.nu, base.lambda, base.depth)
+        );
+        // Capped at eta_range·η0 and never above a per-visit gain of 1.
+        assert_eq!(target_params(&c, &detected(1.0)).eta, 0.4);
+        assert!(should_apply(&c, &base, &t));
+        assert!(!should_apply(&c, &with_eta(0.15), &with_eta(0.17)));
+        assert!(should_apply(&c, &with_eta(0.15), &with_eta(0.19)));
+        assert!(should_apply(&c, &with_eta(0.105), &base));
+    }
+
+    #[test]
     fn a_deterministic_reward_that_moved_is_overwhelming_evidence() {
         let r = measure([stats(10.0, -1.0, -100.0, 0.0)]);
         assert!(r.z_reward.unwrap() > 100.0);
