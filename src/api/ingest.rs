@@ -42,7 +42,7 @@ const BLOCKING_THRESHOLD_BYTES: usize = 16 * 1024;
             (String = "application/x-ndjson"),
         )),
     responses(
-        (status = 200, description = "`{accepted, step, ticks, updates, holds, schedule}` (NDJSON adds `lines`)", body = IngestOutcome),
+        (status = 200, description = "`{accepted, step, ticks, updates, holds, snapshot?, schedule}` (NDJSON adds `lines`; `snapshot: {gap, kink, tick}` when the batch carried one)", body = IngestOutcome),
         (status = 400, description = "malformed JSON (`field` is the path)"),
         (status = 404, description = "unknown session"),
         (status = 409, description = "a step below the session's step"),
@@ -311,9 +311,9 @@ pub(crate) fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
 /// Record a Q snapshot: `{t?, q: [[..]]}` (B×A) or `{t?, candidates: [[..]]}` (ragged).
 #[utoipa::path(post, path = "/v1/sessions/{id}/q-snapshots", tag = "sessions",
     params(("id" = String, Path, description = "session id")),
-    request_body(content = QSnapshot, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`", content_type = "application/json"),
+    request_body(content = QSnapshot, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`, optional `weights` (one per state, ≥ 0)", content_type = "application/json"),
     responses(
-        (status = 200, description = "`{gap, kink, schedule}`", body = SnapshotOutcome),
+        (status = 200, description = "`{gap, kink, tick, schedule}`: `tick` is where the gap counts", body = SnapshotOutcome),
         (status = 400, description = "malformed JSON"),
         (status = 404, description = "unknown session"),
         (status = 409, description = "a step below the session's step"),
