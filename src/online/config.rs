@@ -364,8 +364,12 @@ config_fields! {
     kappa: f64 = 3.0,
     /// `tracking`: the default eta_max is `eta_range`·eta0 (the largest multiplier of η and B).
     eta_range: f64 = 4.0,
-    /// `tracking`: the default eta_min is eta0/`eta_range_down` (1: never below base).
-    eta_range_down: f64 = 1.0,
+    /// `tracking`: the default eta_min is eta0/`eta_range_down`, the floor of the noise response
+    /// (1: never below base).
+    eta_range_down: f64 = 2.0,
+    /// `tracking`: the dead band on the smoothed noise ratio k̃ (reward variance against each
+    /// key's first-seen variance): above it η is multiplied by (noise_ratio_on/k̃)^{1/3}.
+    noise_ratio_on: f64 = 2.0,
     /// `tracking`: η changes only when it moves by at least this relative amount.
     eta_hysteresis: f64 = 0.2,
 }
@@ -473,7 +477,7 @@ impl SessionConfig {
     /// 2.5e-4, 5e-3, 1e-2):
     /// - `paper` policy, η falling (`eta_direction = down`): [η0/10, η0]; rising: [η0, 10·η0];
     ///   ν ∈ [ν0/20, ν0]; λ ≤ 100·λ0 (1e-2 when λ0 = 0);
-    /// - `tracking` policy: η ∈ [η0, eta_range·η0], ν and λ at their base.
+    /// - `tracking` policy: η ∈ [η0/eta_range_down, eta_range·η0], ν and λ at their base.
     fn derive_bounds(&mut self, input: &SessionConfigInput) {
         // Under the paper's policy a bound whose base was not sent keeps the SPEC's literal
         // default (η0/10 is not exactly 3e-5 in floating point).
@@ -617,6 +621,15 @@ impl SessionConfig {
         }
         finite_pos("kappa", c.kappa)?;
         finite_nonneg("eta_hysteresis", c.eta_hysteresis)?;
+        if !(c.noise_ratio_on.is_finite() && c.noise_ratio_on >= 1.0) {
+            return Err(invalid(
+                "noise_ratio_on",
+                format!(
+                    "must be finite and ≥ 1 (a ratio of variances), got {}",
+                    c.noise_ratio_on
+                ),
+            ));
+        }
         finite_pos("clip_max", c.clip_max)?;
         if c.min_samples == 0 {
             return Err(invalid("min_samples", "must be ≥ 1"));

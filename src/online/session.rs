@@ -715,6 +715,7 @@ impl Session {
             + 16 * self.pl_lag.capacity() as u64
             + 48 * self.pending_gaps.len() as u64
             + HISTORY_ENTRY_BYTES * self.history.capacity() as u64
+            + self.tracker.heap_bytes()
     }
 
     /// Bytes of the windows and key accumulators alone (no history), for the memory target.

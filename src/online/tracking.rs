@@ -19,11 +19,20 @@
 //! against the pooled per-sample variance σ² this is ρ = v²/σ², again unitless, and the gain of
 //! a constant-gain tracker that balances lag against noise is g = (4ρ)^{1/3} (SPEC §1.5).
 //!
+//! Noise. Drift calls for a larger step, more noise for a smaller one: at a fixed drift the
+//! tracking gain falls as σ^{-2/3}. Each key's pooled reward variance is remembered the first
+//! time the key is eligible; the noise ratio k = Σ w·σ²_now / Σ w·σ²_ref (visit weights, keys
+//! with a reference) is unitless and 1 on a stream whose noise did not change.
+//!
 //! Response. While the smoothed z̃ is below `drift_z_on` (and, once on, until it falls below
-//! `drift_z_off`) every parameter is exactly its base. Otherwise η = clip(κ·g̃, η_min, η_max)
-//! with the bounds derived from the base (η0 and `eta_range`·η0 by default), and the budget B
-//! follows the same multiplier; ν, λ and the depth D stay at base, so no two responses can
-//! compound (a larger step with a heavier regulariser diverged when measured).
+//! `drift_z_off`) and the smoothed k̃ is at most `noise_ratio_on`, every parameter is exactly
+//! its base. Detected drift asks for η_d = max(η0, κ·g̃); more noise multiplies it by
+//! m = (noise_ratio_on/k̃)^{1/3}; η = clip(η_d·m, η_min, η_max) with the bounds derived from the
+//! base (η0/2 and `eta_range`·η0 by default). The budget B follows the drift's multiplier
+//! η_d/η0; ν, λ and the depth D stay at base, so no two responses can compound (a larger step
+//! with a heavier regulariser diverged when measured).
+
+use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -39,9 +48,14 @@ const MIN_DOF: f64 = 5.0;
 const MAX_KEY_RATIO: f64 = 1e4;
 /// A window variance this small against the key's own mean² counts as a deterministic reward.
 const DETERMINISTIC: f64 = 1e-12;
+/// Noise that appeared where the rewards were deterministic reads as this ratio (the floor of η
+/// then decides the step).
+const MAX_NOISE_RATIO: f64 = 1e6;
+/// Keys whose reference variance is remembered; later keys enter no noise ratio (memory bound).
+pub const MAX_REFERENCE_KEYS: usize = 65_536;
 
 /// What the tracking signal read at one tick (all unitless).
-#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq, ToSchema)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq, ToSchema)]
 pub struct DriftSignal {
     /// Drift evidence at this tick in null standard deviations (max of the two parts); null
     /// without an eligible key.
@@ -59,6 +73,33 @@ pub struct DriftSignal {
     pub detected: bool,
     /// Keys that entered the statistic.
     pub keys: u64,
+    /// k = Σ w·σ²_now / Σ w·σ²_ref: the rewards' noise against the noise each key showed when it
+    /// first became eligible (1: unchanged); null without an eligible key.
+    pub noise_ratio: Option<f64>,
+    /// Its EMA over the ticks where it was defined (1 before).
+    pub smoothed_noise_ratio: f64,
+    /// The step's multiplier for the added noise, (noise_ratio_on/k̃)^{1/3} above the band, else 1.
+    pub noise_multiplier: f64,
+}
+
+impl Default for DriftSignal {
+    /// Nothing measured yet: no drift, the noise as it was (ratio and multiplier 1).
+    fn default() -> Self {
+        DriftSignal {
+            z: None,
+            z_reward: None,
+            z_transition: None,
+            ratio: None,
+            smoothed_z: 0.0,
+            smoothed_ratio: 0.0,
+            gain: 0.0,
+            detected: false,
+            keys: 0,
+            noise_ratio: None,
+            smoothed_noise_ratio: 1.0,
+            noise_multiplier: 1.0,
+        }
+    }
 }
 
 /// One part (reward or transitions) of the statistic, accumulated over keys.
@@ -180,6 +221,10 @@ pub struct Tracker {
     pub signal: DriftSignal,
     /// Ticks at which z was defined.
     pub defined: u64,
+    /// Ticks at which the noise ratio was defined.
+    pub noise_defined: u64,
+    /// Each key's pooled reward variance when it was first eligible.
+    pub reference: BTreeMap<u64, f64>,
 }
 
 fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
@@ -197,6 +242,8 @@ impl Tracker {
         keys: impl IntoIterator<Item = KeyStats>,
         config: &SessionConfig,
     ) -> &DriftSignal {
+        let keys: Vec<KeyStats> = keys.into_iter().collect();
+        let noise = self.noise_ratio(&keys);
         let r = measure(keys);
         let beta = config.drift_beta;
         let s = &mut self.signal;
@@ -230,21 +277,88 @@ impl Tracker {
         } else {
             s.smoothed_z >= config.drift_z_on
         };
+        s.noise_ratio = noise;
+        if let Some(k) = noise {
+            s.smoothed_noise_ratio = if self.noise_defined == 0 {
+                k
+            } else {
+                beta * s.smoothed_noise_ratio + (1.0 - beta) * k
+            };
+            self.noise_defined += 1;
+        } else if self.noise_defined == 0 {
+            s.smoothed_noise_ratio = 1.0;
+        }
+        let on = config.noise_ratio_on;
+        s.noise_multiplier = if s.smoothed_noise_ratio > on {
+            (on / s.smoothed_noise_ratio).cbrt()
+        } else {
+            1.0
+        };
         &self.signal
+    }
+
+    /// The rewards' noise against each key's reference (recorded here the first time a key is
+    /// eligible): None without an eligible key, 1 when rewards were and are deterministic.
+    fn noise_ratio(&mut self, keys: &[KeyStats]) -> Option<f64> {
+        let (mut now, mut reference, mut level, mut counted) = (0.0, 0.0, 0.0, 0u64);
+        for st in keys {
+            let dof = st.n_r + st.n_o - 2.0;
+            if dof < MIN_DOF || st.n_r < 2.0 || st.n_o < 2.0 {
+                continue;
+            }
+            let pooled = ((st.n_r - 1.0) * st.var_r + (st.n_o - 1.0) * st.var_o) / dof;
+            let r = match self.reference.get(&st.key) {
+                Some(&r) => r,
+                None if self.reference.len() < MAX_REFERENCE_KEYS => {
+                    self.reference.insert(st.key, pooled);
+                    pooled
+                }
+                None => continue,
+            };
+            let w = st.n_r + st.n_o;
+            let m = st.mean_r.abs().max(st.mean_o.abs());
+            now += w * pooled;
+            reference += w * r;
+            level += w * m * m;
+            counted += 1;
+        }
+        if counted == 0 {
+            return None;
+        }
+        let tiny = DETERMINISTIC * level.max(f64::MIN_POSITIVE);
+        Some(if reference > tiny {
+            (now / reference).min(MAX_NOISE_RATIO)
+        } else if now > tiny {
+            MAX_NOISE_RATIO
+        } else {
+            1.0
+        })
+    }
+
+    /// Bytes held beyond the struct itself (the reference map, ~48 bytes an entry).
+    pub fn heap_bytes(&self) -> u64 {
+        48 * self.reference.len() as u64
     }
 }
 
-/// The parameters the policy asks for: base while the dead band holds, otherwise η from the
-/// tracking gain inside its bounds and the budget scaled by the same multiplier.
+/// The parameters the policy asks for: base while both dead bands hold; otherwise η from the
+/// tracking gain (never below η0), times the noise multiplier, inside its bounds, and the budget
+/// scaled by the drift's multiplier.
 pub fn target_params(config: &SessionConfig, signal: &DriftSignal) -> Params {
     let c = config;
     let base = base_params(c);
-    if !signal.detected {
+    if !signal.detected && signal.noise_multiplier >= 1.0 {
         return base;
     }
-    // A per-visit gain above 1 overshoots every target, so the tracking step never asks for one.
-    let eta = (c.kappa * signal.gain).min(1.0).clamp(c.eta_min, c.eta_max);
-    let budget = (c.budget0 as f64 * eta / c.eta0)
+    // A per-visit gain above 1 overshoots every target, so the tracking step never asks for one;
+    // drift alone never lowers the step (the noise multiplier does that).
+    let drift_eta = if signal.detected {
+        (c.kappa * signal.gain).min(1.0).max(c.eta0).min(c.eta_max)
+    } else {
+        c.eta0
+    };
+    let eta = (drift_eta * signal.noise_multiplier).clamp(c.eta_min, c.eta_max);
+    let budget = (c.budget0 as f64 * drift_eta / c.eta0)
         .round()
         .min(c.budget_max as f64) as u32;
     Params {
@@ -284,6 +398,7 @@ mod tests {
 
     fn stats(n: f64, mean_r: f64, mean_o: f64, var: f64) -> KeyStats {
         KeyStats {
+            key: 0,
             n_r: n,
             n_o: n,
             mean_r,
@@ -370,5 +485,83 @@ mod tests {
         assert_eq!(r.ratio_reward, Some(f64::INFINITY));
         // And one that did not move is no evidence at all.
         assert_eq!(measure([stats(10.0, -1.0, -1.0, 0.0)]).z_reward, None);
+    }
+
+    fn keyed(key: u64, var: f64) -> KeyStats {
+        KeyStats {
+            key,
+            ..stats(10.0, 1.0, 1.0, var)
+        }
+    }
+
+    #[test]
+    fn the_noise_ratio_reads_each_key_against_its_first_variance() {
+        let c = SessionConfig::resolve(&serde_json::from_str(r#"{"preset":"tracking"}"#).unwrap())
+            .unwrap();
+        let mut t = Tracker::default();
+        let s = t.update([keyed(1, 1.0), keyed(2, 3.0)], &c);
+        assert_eq!(s.noise_ratio, Some(1.0));
+        assert_eq!(s.noise_multiplier, 1.0);
+        // Both variances ×4 (weights 20 each): k = 4; EMA 0.7·1 + 0.3·4 = 1.9, inside the band.
+        let s = t.update([keyed(1, 4.0), keyed(2, 12.0)], &c);
+        assert!((s.noise_ratio.unwrap() - 4.0).abs() < 1e-12);
+        assert!((s.smoothed_noise_ratio - 1.9).abs() < 1e-12);
+        assert_eq!(s.noise_multiplier, 1.0);
+        // A third key enters with its own reference and counts as unchanged: k = (80+80+20)/(60).
+        let s = t.update([keyed(1, 4.0), keyed(2, 12.0), keyed(3, 1.0)], &c);
+        let k = (20.0 * 4.0 + 20.0 * 12.0 + 20.0) / (20.0 * 1.0 + 20.0 * 3.0 + 20.0);
+        let smoothed = 0.7 * 1.9 + 0.3 * k;
+        assert!((s.smoothed_noise_ratio - smoothed).abs() < 1e-12);
+        assert!((s.noise_multiplier - (2.0 / smoothed).cbrt()).abs() < 1e-12);
+        assert_eq!(t.reference.len(), 3);
+        // Rewards scaled by 100: the same ratio.
+        let mut u = Tracker::default();
+        u.update([keyed(1, 1e4), keyed(2, 3e4)], &c);
+        assert!(
+            (u.update([keyed(1, 4e4), keyed(2, 12e4)], &c)
+                .noise_ratio
+                .unwrap()
+                - 4.0)
+                .abs()
+                < 1e-12
+        );
+    }
+
+    #[test]
+    fn noise_lowers_eta_to_its_floor_and_leaves_the_budget() {
+        let c = SessionConfig::resolve(
+            &serde_json::from_str(r#"{"preset":"tracking","eta0":0.1}"#).unwrap(),
+        )
+        .unwrap();
+        assert!((c.eta_min - 0.05).abs() < 1e-15);
+        let mut t = Tracker::default();
+        // Deterministic rewards at first, noisy later: the largest ratio, η at eta0/2.
+        t.update([keyed(1, 0.0), keyed(2, 0.0)], &c);
+        for _ in 0..3 {
+            t.update([keyed(1, 0.5), keyed(2, 0.0)], &c);
+        }
+        assert_eq!(t.signal.noise_ratio, Some(MAX_NOISE_RATIO));
+        assert!(!t.signal.detected);
+        let p = target_params(&c, &t.signal);
+        assert!((p.eta - 0.05).abs() < 1e-15);
+        assert_eq!(p.budget, c.budget0);
+        // A milder rise: k̃ = 4 gives (2/4)^{1/3}; with detected drift the two multiply.
+        let signal = DriftSignal {
+            smoothed_noise_ratio: 4.0,
+            noise_multiplier: 0.5f64.cbrt(),
+            detected: true,
+            gain: 0.1,
+            ..DriftSignal::default()
+        };
+        let p = target_params(&c, &signal);
+        assert!((p.eta - 0.3 * 0.5f64.cbrt()).abs() < 1e-15);
+        assert_eq!(p.budget, 3 * c.budget0);
+        // Drift alone never lowers the step below base.
+        let slow = DriftSignal {
+            detected: true,
+            gain: 0.01,
+            ..DriftSignal::default()
+        };
+        assert_eq!(target_params(&c, &slow).eta, 0.1);
     }
 }

@@ -49,6 +49,8 @@ pub struct NextAcc {
 /// One key's sample moments in the recent (R) and old (O) windows.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct KeyStats {
+    /// The key itself (stable while the key is live, unlike its slot).
+    pub key: u64,
     pub n_r: f64,
     pub n_o: f64,
     /// Mean reward per window.
@@ -550,6 +552,7 @@ impl Windows {
             }
         };
         KeyStats {
+            key: acc.key,
             n_r,
             n_o,
             mean_r,

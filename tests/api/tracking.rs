@@ -94,7 +94,8 @@ async fn a_drift_raises_eta_inside_its_safe_range_and_nothing_else() {
     let stream = drifting_stream(12_000, 3, 5e-4, 4_000);
     let (created, history) = run(&app, tracking_config(0.02), &stream).await;
     let config = &created["config"];
-    assert_eq!(f(&config["eta_min"]), 0.02);
+    // The floor eta0/2 belongs to the noise response; a drift alone never goes below base.
+    assert_eq!(f(&config["eta_min"]), 0.01);
     assert_eq!(f(&config["eta_max"]), 0.08);
     let last = history.last().expect("ticks");
     assert_eq!(last["proxies"]["drift"]["detected"], true, "{last}");
@@ -102,6 +103,7 @@ async fn a_drift_raises_eta_inside_its_safe_range_and_nothing_else() {
     for entry in &history {
         let eta = f(&entry["eta"]);
         assert!((0.02..=0.08).contains(&eta), "eta {eta}");
+        assert_eq!(entry["proxies"]["drift"]["noise_multiplier"], 1.0);
         assert_eq!(entry["nu"], created["schedule"]["nu"]);
         assert_eq!(entry["lambda"], created["schedule"]["lambda"]);
         assert_eq!(entry["depth"], created["schedule"]["depth"]);
@@ -184,6 +186,39 @@ async fn weights_make_the_quantile_gap_follow_the_visited_states() {
         .await;
     assert_eq!(status, 422, "{answer}");
     assert_eq!(answer["error"]["field"], "weights");
+}
+
+#[tokio::test]
+async fn rewards_that_grow_noisier_lower_eta_to_its_floor_and_nothing_else() {
+    let app = spawn_app().await;
+    // The same means throughout; from step 6,000 the noise is 4× larger (variance ×16).
+    let mut stream = noisy_stream(8, 2, 16_000, 11, 0.0);
+    for x in &mut stream {
+        let mean = x.s as f64 * 0.1 + x.a as f64 * 0.05;
+        if x.t > 6_000 {
+            x.r = mean + 4.0 * (x.r - mean);
+        }
+    }
+    let (created, history) = run(&app, tracking_config(0.04), &stream).await;
+    let base = &created["schedule"];
+    for entry in history.iter().filter(|e| f(&e["tick"]) <= 6_000.0) {
+        assert_eq!(entry["version"], 0, "tick {}", entry["tick"]);
+    }
+    let last = history.last().expect("ticks");
+    let drift = &last["proxies"]["drift"];
+    assert!(f(&drift["smoothed_noise_ratio"]) > 8.0, "{drift}");
+    // At (or within the η hysteresis of) the floor eta0/2.
+    let eta = f(&last["eta"]);
+    assert!((0.02..=0.02 * 1.2).contains(&eta), "{last}");
+    for p in ["nu", "lambda", "depth", "budget"] {
+        assert_eq!(last[p], base[p], "{p}");
+    }
+    for entry in &history {
+        let eta = f(&entry["eta"]);
+        assert!((0.02..=0.04).contains(&eta), "eta {eta} at tick {}", entry["tick"]);
+    }
+    let updates = history.iter().filter(|e| e["applied"] == true).count();
+    assert!(updates <= 5, "{updates} updates");
 }
 
 #[tokio::test]
