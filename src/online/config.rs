@@ -372,6 +372,11 @@ config_fields! {
     noise_ratio_on: f64 = 2.0,
     /// `tracking`: η changes only when it moves by at least this relative amount.
     eta_hysteresis: f64 = 0.2,
+    /// `tracking`, vector sessions: a key's transitions within one block of this many steps
+    /// form one cluster of the signal's variance (a trajectory crossing one cell of a continuous
+    /// state is autocorrelated; 1 treats every transition as independent). A window holds
+    /// w1/block_steps blocks, so keep it well below w1.
+    block_steps: u64 = 100,
 }
 
 /// A bound the service derived from a base value the trainer sent (reported at creation, so a
@@ -621,6 +626,12 @@ impl SessionConfig {
         }
         finite_pos("kappa", c.kappa)?;
         finite_nonneg("eta_hysteresis", c.eta_hysteresis)?;
+        if c.block_steps == 0 || c.block_steps > 1 << 40 {
+            return Err(invalid(
+                "block_steps",
+                format!("must be in 1..=2^40, got {}", c.block_steps),
+            ));
+        }
         if !(c.noise_ratio_on.is_finite() && c.noise_ratio_on >= 1.0) {
             return Err(invalid(
                 "noise_ratio_on",
@@ -952,7 +963,7 @@ mod tests {
         assert_eq!(fields, ["eta_min", "eta_max", "lambda_max"]);
         let tracking =
             SessionConfig::resolve(&input(r#"{"preset":"tracking","eta0":0.1}"#)).unwrap();
-        assert_eq!((tracking.eta_min, tracking.eta_max), (0.1, 0.4));
+        assert_eq!((tracking.eta_min, tracking.eta_max), (0.05, 0.4));
         assert_eq!((tracking.nu_min, tracking.nu_max), (5e-3, 5e-3));
         assert_eq!(tracking.lambda_max, 1e-4);
         assert_eq!(tracking.minibatch, 0);

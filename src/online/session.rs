@@ -254,7 +254,12 @@ impl Session {
         let mut session = Session {
             id,
             labels,
-            windows: Windows::new(encoder.is_none(), width, config.window_capacity()),
+            windows: Windows::new(
+                encoder.is_none(),
+                width,
+                config.window_capacity(),
+                config.block_steps,
+            ),
             encoder,
             created_ms: now,
             last_activity_ms: now,

@@ -181,18 +181,20 @@ pub struct Reading {
 pub fn measure(keys: impl IntoIterator<Item = KeyStats>) -> Reading {
     let (mut reward, mut transition) = (Part::default(), Part::default());
     for st in keys {
-        let dof = st.n_r + st.n_o - 2.0;
-        if dof < MIN_DOF || st.n_r < 2.0 || st.n_o < 2.0 {
+        // Tabular: n_R + n_O − 2; vector sessions: the clusters' G_R + G_O − 2.
+        let dof = st.dof_r + st.dof_o;
+        if dof < MIN_DOF || st.dof_r < 1.0 || st.dof_o < 1.0 {
             continue;
         }
         let nbar = 0.5 * (st.n_r + st.n_o);
         let w = st.n_r + st.n_o;
         let d = st.mean_r - st.mean_o;
-        let pooled = ((st.n_r - 1.0) * st.var_r + (st.n_o - 1.0) * st.var_o) / dof;
+        let samples = st.n_r + st.n_o - 2.0;
+        let pooled = ((st.n_r - 1.0) * st.var_r + (st.n_o - 1.0) * st.var_o) / samples;
         let level = st.mean_r.abs().max(st.mean_o.abs());
         let reward_change = Change {
             d2: d * d,
-            s2: st.var_r / st.n_r + st.var_o / st.n_o,
+            s2: st.vm_r + st.vm_o,
             sigma2: pooled,
             scale2: level * level,
         };
@@ -200,8 +202,8 @@ pub fn measure(keys: impl IntoIterator<Item = KeyStats>) -> Reading {
         // φ rows are one-hot or sent features; 1 is their scale for the deterministic test.
         let transition_change = Change {
             d2: st.dp2,
-            s2: st.tr_r / st.n_r + st.tr_o / st.n_o,
-            sigma2: ((st.n_r - 1.0) * st.tr_r + (st.n_o - 1.0) * st.tr_o) / dof,
+            s2: st.vmp_r + st.vmp_o,
+            sigma2: ((st.n_r - 1.0) * st.tr_r + (st.n_o - 1.0) * st.tr_o) / samples,
             scale2: 1.0,
         };
         transition.add(transition_change, dof, nbar, w);
@@ -303,7 +305,7 @@ impl Tracker {
         let (mut now, mut reference, mut level, mut counted) = (0.0, 0.0, 0.0, 0u64);
         for st in keys {
             let dof = st.n_r + st.n_o - 2.0;
-            if dof < MIN_DOF || st.n_r < 2.0 || st.n_o < 2.0 {
+            if st.dof_r + st.dof_o < MIN_DOF || st.dof_r < 1.0 || st.dof_o < 1.0 {
                 continue;
             }
             let pooled = ((st.n_r - 1.0) * st.var_r + (st.n_o - 1.0) * st.var_o) / dof;
@@ -408,6 +410,12 @@ mod tests {
             dp2: 0.0,
             tr_r: 0.0,
             tr_o: 0.0,
+            vm_r: var / n,
+            vm_o: var / n,
+            vmp_r: 0.0,
+            vmp_o: 0.0,
+            dof_r: n - 1.0,
+            dof_o: n - 1.0,
         }
     }
 
@@ -435,6 +443,8 @@ mod tests {
             mean_o: 100.0 * s.mean_o - 7.0,
             var_r: 1e4 * s.var_r,
             var_o: 1e4 * s.var_o,
+            vm_r: 1e4 * s.vm_r,
+            vm_o: 1e4 * s.vm_o,
             ..s
         });
         let a = measure(base);

@@ -36,6 +36,22 @@ pub struct KeyAcc {
     pub sum_phi2: [f64; 2],
     /// Tabular sessions: Σc_R², Σc_R·c_O, Σc_O² over the key's next states.
     pub s2: [u64; 3],
+    /// Vector sessions, per window, over the key's clusters c (its transitions in one block of
+    /// `block_steps` steps): their count G, Σn_c², Σs_c², Σn_c·s_c (s_c the cluster's reward
+    /// sum) and Σ‖S_c‖² (S_c its φ sum); Σn_c·S_c lives in `phi_nc_sums`.
+    pub clusters: [u64; 2],
+    pub nc2: [u64; 2],
+    pub sc2: [f64; 2],
+    pub nc_sc: [f64; 2],
+    pub phi_sc2: [f64; 2],
+}
+
+/// One cluster's running sums in one window (vector sessions); its φ sum lives in
+/// `Windows::cluster_phi`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct ClusterAcc {
+    pub n: u64,
+    pub s_r: f64,
 }
 
 /// Per (key, next state) counts of a tabular session.
@@ -64,6 +80,16 @@ pub struct KeyStats {
     /// Trace of the sample covariance of φ(s') per window.
     pub tr_r: f64,
     pub tr_o: f64,
+    /// Variance of each window's mean reward and the trace of that of its mean φ, with the
+    /// degrees of freedom behind them: var/n and n − 1 for tabular sessions (transitions of one
+    /// state-action pair are independent), cluster-robust over blocks of `block_steps` steps for
+    /// vector sessions (a trajectory crossing one cell of a continuous state is autocorrelated).
+    pub vm_r: f64,
+    pub vm_o: f64,
+    pub vmp_r: f64,
+    pub vmp_o: f64,
+    pub dof_r: f64,
+    pub dof_o: f64,
 }
 
 /// One key's drift between the windows, as the estimator reads it.
@@ -103,13 +129,24 @@ pub struct Windows {
     next_index: FxHashMap<u64, u32>,
     next_accs: Vec<NextAcc>,
     free_nexts: Vec<u32>,
+    /// Vector sessions: steps per block of the cluster-robust variance (≥ 1).
+    block_steps: u64,
+    /// (key slot, window, block) → cluster slot.
+    cluster_index: FxHashMap<(u32, u8, u64), u32>,
+    cluster_accs: Vec<ClusterAcc>,
+    /// Σφ per cluster slot (`width` values).
+    cluster_phi: Vec<f64>,
+    free_clusters: Vec<u32>,
+    /// Σn_c·S_c per key slot: `2·width` values, R then O.
+    phi_nc_sums: Vec<f64>,
 }
 
 const INITIAL_ROWS: usize = 1024;
 
 impl Windows {
     /// `max_rows` is the config's `window_capacity()`; validation keeps the ring within it.
-    pub fn new(tabular: bool, width: usize, max_rows: u64) -> Windows {
+    /// `block_steps` (≥ 1) sets the clusters of a vector session's variance.
+    pub fn new(tabular: bool, width: usize, max_rows: u64, block_steps: u64) -> Windows {
         let rows = (INITIAL_ROWS as u64).min(max_rows.max(1)) as usize;
         Windows {
             width,
@@ -133,6 +170,12 @@ impl Windows {
             next_index: FxHashMap::default(),
             next_accs: Vec::new(),
             free_nexts: Vec::new(),
+            block_steps: block_steps.max(1),
+            cluster_index: FxHashMap::default(),
+            cluster_accs: Vec::new(),
+            cluster_phi: Vec::new(),
+            free_clusters: Vec::new(),
+            phi_nc_sums: Vec::new(),
         }
     }
 
@@ -172,7 +215,12 @@ impl Windows {
         let nexts = (self.next_accs.capacity() * std::mem::size_of::<NextAcc>()) as u64
             + map(self.next_index.capacity(), 12)
             + 4 * self.free_nexts.capacity() as u64;
-        ring + keys + nexts
+        let clusters = (self.cluster_accs.capacity() * std::mem::size_of::<ClusterAcc>()) as u64
+            + map(self.cluster_index.capacity(), 24)
+            + 8 * self.cluster_phi.capacity() as u64
+            + 4 * self.free_clusters.capacity() as u64
+            + 8 * self.phi_nc_sums.capacity() as u64;
+        ring + keys + nexts + clusters
     }
 
     #[inline]
@@ -225,6 +273,10 @@ impl Windows {
                         self.accs.push(KeyAcc::default());
                         self.phi_sums
                             .extend(std::iter::repeat_n(0.0, 2 * self.width));
+                        if !self.tabular {
+                            self.phi_nc_sums
+                                .extend(std::iter::repeat_n(0.0, 2 * self.width));
+                        }
                         (self.accs.len() - 1) as u32
                     }
                 };
@@ -235,6 +287,9 @@ impl Windows {
                 };
                 let w = 2 * self.width;
                 self.phi_sums[slot as usize * w..(slot as usize + 1) * w].fill(0.0);
+                if !self.tabular {
+                    self.phi_nc_sums[slot as usize * w..(slot as usize + 1) * w].fill(0.0);
+                }
                 self.key_index.insert(key, slot);
                 slot
             }
@@ -323,6 +378,7 @@ impl Windows {
                 norm2 += x * x;
             }
             self.accs[k].sum_phi2[w] += norm2;
+            self.cluster_add(row, w);
         }
         let acc = &mut self.accs[k];
         acc.n[w] += 1;
@@ -344,6 +400,9 @@ impl Windows {
             acc.s2[2 * w] -= 2 * old - 1;
             acc.s2[1] -= other;
         }
+        if !self.tabular {
+            self.cluster_remove(row, w);
+        }
         let width = self.width;
         let acc = &mut self.accs[k];
         acc.n[w] -= 1;
@@ -352,7 +411,13 @@ impl Windows {
             acc.sum_r[w] = 0.0;
             acc.sum_rr[w] = 0.0;
             acc.sum_phi2[w] = 0.0;
+            acc.sc2[w] = 0.0;
+            acc.nc_sc[w] = 0.0;
+            acc.phi_sc2[w] = 0.0;
             self.phi_sums[base..base + width].fill(0.0);
+            if !self.tabular {
+                self.phi_nc_sums[base..base + width].fill(0.0);
+            }
         } else {
             acc.sum_r[w] -= r;
             acc.sum_rr[w] -= r * r;
@@ -366,6 +431,87 @@ impl Windows {
                 }
                 self.accs[k].sum_phi2[w] -= norm2;
             }
+        }
+    }
+
+    /// Add ring row `row` to its cluster in window `w`, updating the key's cluster sums with the
+    /// exact increments ((n+1)² − n² = 2n + 1, (s + r)² − s² = 2sr + r², …).
+    fn cluster_add(&mut self, row: usize, w: usize) {
+        let k = self.keys[row];
+        let block = self.steps[row] / self.block_steps;
+        let width = self.width;
+        let c = match self.cluster_index.get(&(k, w as u8, block)) {
+            Some(&c) => c,
+            None => {
+                let c = match self.free_clusters.pop() {
+                    Some(c) => c,
+                    None => {
+                        self.cluster_accs.push(ClusterAcc::default());
+                        self.cluster_phi.extend(std::iter::repeat_n(0.0, width));
+                        (self.cluster_accs.len() - 1) as u32
+                    }
+                };
+                self.cluster_accs[c as usize] = ClusterAcc::default();
+                self.cluster_phi[c as usize * width..(c as usize + 1) * width].fill(0.0);
+                self.cluster_index.insert((k, w as u8, block), c);
+                self.accs[k as usize].clusters[w] += 1;
+                c
+            }
+        };
+        let r = self.rewards[row];
+        let cl = &mut self.cluster_accs[c as usize];
+        let (n, s) = (cl.n, cl.s_r);
+        cl.n += 1;
+        cl.s_r += r;
+        let acc = &mut self.accs[k as usize];
+        acc.nc2[w] += 2 * n + 1;
+        acc.sc2[w] += 2.0 * s * r + r * r;
+        acc.nc_sc[w] += s + (n + 1) as f64 * r;
+        let phi = &self.phi[row * width..(row + 1) * width];
+        let sums = &mut self.cluster_phi[c as usize * width..(c as usize + 1) * width];
+        let nc = &mut self.phi_nc_sums
+            [k as usize * 2 * width + w * width..k as usize * 2 * width + (w + 1) * width];
+        let mut d2 = 0.0;
+        for ((sc, ncs), &x) in sums.iter_mut().zip(nc.iter_mut()).zip(phi) {
+            d2 += 2.0 * *sc * x + x * x;
+            *ncs += *sc + (n + 1) as f64 * x;
+            *sc += x;
+        }
+        acc.phi_sc2[w] += d2;
+    }
+
+    /// Remove ring row `row` from its cluster in window `w` (the cluster goes when it empties).
+    fn cluster_remove(&mut self, row: usize, w: usize) {
+        let k = self.keys[row];
+        let block = self.steps[row] / self.block_steps;
+        let width = self.width;
+        let c = self.cluster_index[&(k, w as u8, block)];
+        let r = self.rewards[row];
+        let cl = &mut self.cluster_accs[c as usize];
+        let (n, s) = (cl.n, cl.s_r);
+        let (n1, s1) = (n - 1, s - r);
+        cl.n = n1;
+        cl.s_r = s1;
+        let acc = &mut self.accs[k as usize];
+        acc.nc2[w] -= 2 * n - 1;
+        acc.sc2[w] += s1 * s1 - s * s;
+        acc.nc_sc[w] += n1 as f64 * s1 - n as f64 * s;
+        let phi = &self.phi[row * width..(row + 1) * width];
+        let sums = &mut self.cluster_phi[c as usize * width..(c as usize + 1) * width];
+        let nc = &mut self.phi_nc_sums
+            [k as usize * 2 * width + w * width..k as usize * 2 * width + (w + 1) * width];
+        let mut d2 = 0.0;
+        for ((sc, ncs), &x) in sums.iter_mut().zip(nc.iter_mut()).zip(phi) {
+            let s1 = *sc - x;
+            d2 += s1 * s1 - *sc * *sc;
+            *ncs += n1 as f64 * s1 - n as f64 * *sc;
+            *sc = s1;
+        }
+        acc.phi_sc2[w] += d2;
+        if n1 == 0 {
+            self.cluster_index.remove(&(k, w as u8, block));
+            self.free_clusters.push(c);
+            acc.clusters[w] -= 1;
         }
     }
 
@@ -422,6 +568,18 @@ impl Windows {
             acc.sum_phi2 = [0.0; 2];
         }
         self.phi_sums.fill(0.0);
+        if !self.tabular {
+            self.phi_nc_sums.fill(0.0);
+            self.cluster_phi.fill(0.0);
+            for cl in &mut self.cluster_accs {
+                cl.s_r = 0.0;
+            }
+            for acc in &mut self.accs {
+                acc.sc2 = [0.0; 2];
+                acc.nc_sc = [0.0; 2];
+                acc.phi_sc2 = [0.0; 2];
+            }
+        }
         let width = self.width;
         for seq in self.head..self.in_r {
             let w = if seq < self.in_o { OLD } else { RECENT };
@@ -440,6 +598,36 @@ impl Windows {
                     norm2 += x * x;
                 }
                 self.accs[k].sum_phi2[w] += norm2;
+                let c =
+                    self.cluster_index[&(k as u32, w as u8, self.steps[row] / self.block_steps)];
+                self.cluster_accs[c as usize].s_r += r;
+                for (s, &x) in self.cluster_phi[c as usize * width..(c as usize + 1) * width]
+                    .iter_mut()
+                    .zip(phi)
+                {
+                    *s += x;
+                }
+            }
+        }
+        if !self.tabular {
+            // The key totals from the clusters, in a fixed (sorted) order.
+            let mut clusters: Vec<_> = self.cluster_index.iter().map(|(&id, &c)| (id, c)).collect();
+            clusters.sort_unstable();
+            for ((k, w, _), c) in clusters {
+                let (k, w, c) = (k as usize, w as usize, c as usize);
+                let cl = &self.cluster_accs[c];
+                let acc = &mut self.accs[k];
+                acc.sc2[w] += cl.s_r * cl.s_r;
+                acc.nc_sc[w] += cl.n as f64 * cl.s_r;
+                let sums = &self.cluster_phi[c * width..(c + 1) * width];
+                let nc = &mut self.phi_nc_sums
+                    [k * 2 * width + w * width..k * 2 * width + (w + 1) * width];
+                let mut s2 = 0.0;
+                for (ncs, &x) in nc.iter_mut().zip(sums) {
+                    s2 += x * x;
+                    *ncs += cl.n as f64 * x;
+                }
+                acc.phi_sc2[w] += s2;
             }
         }
     }
@@ -551,18 +739,67 @@ impl Windows {
                 0.0
             }
         };
+        let (var_r, var_o) = (
+            var(n_r, acc.sum_r[RECENT], acc.sum_rr[RECENT]),
+            var(n_o, acc.sum_r[OLD], acc.sum_rr[OLD]),
+        );
+        let ([vm_r, vm_o], [vmp_r, vmp_o], [dof_r, dof_o]) = if self.tabular {
+            let per = |v: f64, n: f64| if n >= 1.0 { v / n } else { 0.0 };
+            (
+                [per(var_r, n_r), per(var_o, n_o)],
+                [per(tr_r, n_r), per(tr_o, n_o)],
+                [(n_r - 1.0).max(0.0), (n_o - 1.0).max(0.0)],
+            )
+        } else {
+            let [r, o] = [RECENT, OLD].map(|w| self.clustered_variances(k, w));
+            ([r.0, o.0], [r.1, o.1], [r.2, o.2])
+        };
         KeyStats {
             key: acc.key,
             n_r,
             n_o,
             mean_r,
             mean_o,
-            var_r: var(n_r, acc.sum_r[RECENT], acc.sum_rr[RECENT]),
-            var_o: var(n_o, acc.sum_r[OLD], acc.sum_rr[OLD]),
+            var_r,
+            var_o,
             dp2: dp2.max(0.0),
             tr_r,
             tr_o,
+            vm_r,
+            vm_o,
+            vmp_r,
+            vmp_o,
+            dof_r,
+            dof_o,
         }
+    }
+
+    /// Cluster-robust variances of key `k`'s mean reward and mean φ (trace) in window `w`, with
+    /// G − 1 degrees of freedom: Σ_c (s_c − n_c·ȳ)² · G/(G − 1) / n², expanded over the running
+    /// sums (0, 0, 0 below two clusters).
+    fn clustered_variances(&self, k: u32, w: usize) -> (f64, f64, f64) {
+        let acc = &self.accs[k as usize];
+        let g = acc.clusters[w];
+        if g < 2 {
+            return (0.0, 0.0, 0.0);
+        }
+        let n = acc.n[w] as f64;
+        let scale = g as f64 / ((g - 1) as f64 * n * n);
+        let nc2 = acc.nc2[w] as f64;
+        let mean = acc.sum_r[w] / n;
+        let vm = (acc.sc2[w] - 2.0 * mean * acc.nc_sc[w] + mean * mean * nc2).max(0.0) * scale;
+        let width = self.width;
+        let base = k as usize * 2 * width + w * width;
+        let sums = &self.phi_sums[base..base + width];
+        let nc = &self.phi_nc_sums[base..base + width];
+        let (mut cross, mut m2) = (0.0, 0.0);
+        for (&s, &x) in sums.iter().zip(nc) {
+            let mu = s / n;
+            cross += mu * x;
+            m2 += mu * mu;
+        }
+        let vmp = (acc.phi_sc2[w] - 2.0 * cross + m2 * nc2).max(0.0) * scale;
+        (vm, vmp, (g - 1) as f64)
     }
 
     /// The drift of one key between the windows (SPEC §1.3, `drift_estimator`).
@@ -591,11 +828,13 @@ impl Windows {
 
 #[cfg(test)]
 mod tests {
+    use std::collections::BTreeMap;
+
     use super::*;
 
     #[test]
     fn windows_split_steps_into_recent_old_and_pending() {
-        let mut w = Windows::new(true, 0, 1 << 20);
+        let mut w = Windows::new(true, 0, 1 << 20, 1);
         for step in 1..=25 {
             w.push_tabular(step, 7, step as f64, step % 3);
         }
@@ -615,7 +854,7 @@ mod tests {
 
     #[test]
     fn tabular_next_state_sums_match_a_direct_count() {
-        let mut w = Windows::new(true, 0, 1 << 20);
+        let mut w = Windows::new(true, 0, 1 << 20, 1);
         // key 1: old window next states [0,0,1,2], recent [1,1,1,2].
         let nexts = [0u64, 0, 1, 2, 1, 1, 1, 2];
         for (i, &nx) in nexts.iter().enumerate() {
@@ -632,7 +871,7 @@ mod tests {
 
     #[test]
     fn keys_are_released_when_their_last_transition_leaves() {
-        let mut w = Windows::new(true, 0, 1 << 20);
+        let mut w = Windows::new(true, 0, 1 << 20, 1);
         for step in 1..=5000 {
             w.push_tabular(step, step, 1.0, 0);
             w.advance(step, 10);
@@ -645,7 +884,7 @@ mod tests {
     #[test]
     fn the_ring_stops_growing_at_its_capacity_and_wraps_correctly() {
         // Windows of 2·w1 = 20 steps plus h = 5 pending: at most 25 rows.
-        let mut w = Windows::new(true, 0, 25);
+        let mut w = Windows::new(true, 0, 25, 1);
         let mut sum = 0.0;
         for step in 1..=1000u64 {
             w.push_tabular(step, step % 3, step as f64, 0);
@@ -662,7 +901,7 @@ mod tests {
 
     #[test]
     fn the_ring_grows_and_keeps_every_row() {
-        let mut w = Windows::new(false, 2, 1 << 20);
+        let mut w = Windows::new(false, 2, 1 << 20, 1);
         for step in 0..3000u64 {
             w.push_vector(step, step % 5, step as f64, &[step as f64, 1.0]);
         }
@@ -675,7 +914,7 @@ mod tests {
 
     #[test]
     fn recomputing_floating_sums_reproduces_the_incremental_ones_on_exact_data() {
-        let mut w = Windows::new(false, 3, 1 << 20);
+        let mut w = Windows::new(false, 3, 1 << 20, 1);
         for step in 1..=200u64 {
             let x = (step % 7) as f64;
             w.push_vector(step, step % 4, x, &[x, -x, 0.5]);
@@ -686,5 +925,73 @@ mod tests {
         let before = w.clone();
         w.recompute_float_sums();
         assert_eq!(before, w);
+    }
+
+    /// The cluster-robust moments of a vector session against a direct computation from the
+    /// rows, after the windows slid and again after the floating sums were recomputed.
+    #[test]
+    fn vector_cluster_variances_match_a_direct_computation() {
+        let mut seed: u64 = 12345;
+        let mut rnd = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (block, w1) = (5, 60);
+        let mut w = Windows::new(false, 2, 1 << 20, block);
+        let mut rows = Vec::new();
+        for step in 1..=300u64 {
+            // Runs of the same key, so that clusters hold several rows.
+            let key = (step / 3) % 3;
+            let (r, phi) = (rnd() * 2.0 - 0.5, [rnd(), 3.0 * rnd()]);
+            w.push_vector(step, key, r, &phi);
+            rows.push((step, key, r, phi));
+            if step % 20 == 0 {
+                w.advance(step, w1);
+            }
+        }
+        let check = |w: &Windows| {
+            let t = 300;
+            for (&key, &slot) in &w.key_index {
+                let st = w.key_stats(slot);
+                for (lo, hi, vm, vmp, dof) in [
+                    (t - w1, t, st.vm_r, st.vmp_r, st.dof_r),
+                    (t - 2 * w1, t - w1, st.vm_o, st.vmp_o, st.dof_o),
+                ] {
+                    let mine: Vec<_> = rows
+                        .iter()
+                        .filter(|x| x.1 == key && x.0 > lo && x.0 <= hi)
+                        .collect();
+                    let n = mine.len() as f64;
+                    let mean = mine.iter().map(|x| x.2).sum::<f64>() / n;
+                    let mu = [0, 1].map(|i| mine.iter().map(|x| x.3[i]).sum::<f64>() / n);
+                    let mut blocks: BTreeMap<u64, (f64, [f64; 2])> = BTreeMap::new();
+                    for x in &mine {
+                        let e = blocks.entry(x.0 / block).or_default();
+                        e.0 += x.2 - mean;
+                        e.1[0] += x.3[0] - mu[0];
+                        e.1[1] += x.3[1] - mu[1];
+                    }
+                    let g = blocks.len() as f64;
+                    let scale = g / ((g - 1.0) * n * n);
+                    let want_vm = blocks.values().map(|b| b.0 * b.0).sum::<f64>() * scale;
+                    let want_vmp = blocks
+                        .values()
+                        .map(|b| b.1[0] * b.1[0] + b.1[1] * b.1[1])
+                        .sum::<f64>()
+                        * scale;
+                    assert_eq!(dof, g - 1.0, "key {key}");
+                    assert!(
+                        (vm - want_vm).abs() <= 1e-12 * (1.0 + want_vm),
+                        "{vm} {want_vm}"
+                    );
+                    assert!((vmp - want_vmp).abs() <= 1e-12 * (1.0 + want_vmp));
+                }
+            }
+        };
+        check(&w);
+        w.recompute_float_sums();
+        check(&w);
     }
 }

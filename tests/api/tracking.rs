@@ -215,10 +215,77 @@ async fn rewards_that_grow_noisier_lower_eta_to_its_floor_and_nothing_else() {
     }
     for entry in &history {
         let eta = f(&entry["eta"]);
-        assert!((0.02..=0.04).contains(&eta), "eta {eta} at tick {}", entry["tick"]);
+        assert!(
+            (0.02..=0.04).contains(&eta),
+            "eta {eta} at tick {}",
+            entry["tick"]
+        );
     }
     let updates = history.iter().filter(|e| e["applied"] == true).count();
     assert!(updates <= 5, "{updates} updates");
+}
+
+/// A stationary but autocorrelated vector stream (a trajectory crossing a cell of a continuous
+/// state for ten steps at a time, its next-state feature an AR(1) in time): treated as
+/// independent transitions its window means look like drift; as clusters of `block_steps` steps
+/// the schedule stays at base.
+#[tokio::test]
+async fn an_autocorrelated_stationary_vector_stream_stays_at_base_with_blocks() {
+    use rand::{Rng, SeedableRng};
+    let app = spawn_app().await;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    // Eight cells, visited in runs of ten consecutive steps; each cell's feature follows its own
+    // AR(1) in time, so visits within a run are correlated and runs are not.
+    let n = 16_000usize;
+    let mut x = [0.0f64; 8];
+    let mut phi = Vec::with_capacity(n);
+    for i in 0..n {
+        for v in &mut x {
+            *v = 0.9 * *v + 0.2 * rng.random_range(-1.0..1.0);
+        }
+        phi.push(x[(i / 10) % 8]);
+    }
+    let run = |block_steps: u64| {
+        let app = &app;
+        let phi = &phi;
+        async move {
+            let config = json!({"preset": "tracking", "w1": 2000, "w2": 6000, "h": 500,
+                                "eta0": 0.01, "block_steps": block_steps,
+                                "features": {"vector": {"dim": 1}}});
+            let created = app.create(json!({ "config": config })).await;
+            let id = created["id"].as_str().expect("id").to_owned();
+            for start in (0..n).step_by(1000) {
+                let rows = start..start + 1000;
+                let body = json!({
+                    "t": rows.clone().map(|i| i + 1).collect::<Vec<_>>(),
+                    "key": rows.clone().map(|i| (i / 10) % 8).collect::<Vec<_>>(),
+                    "a": rows.clone().map(|_| 0).collect::<Vec<_>>(),
+                    "r": rows.clone().map(|_| 1.0).collect::<Vec<_>>(),
+                    "phi_next": rows.map(|i| vec![phi[i]]).collect::<Vec<_>>(),
+                });
+                let (status, answer) = app
+                    .post_json(&format!("/v1/sessions/{id}/transitions"), &body)
+                    .await;
+                assert_eq!(status, 200, "{answer}");
+            }
+            app.history(&id).await
+        }
+    };
+    let independent = run(1).await;
+    assert!(
+        independent
+            .iter()
+            .any(|e| e["proxies"]["drift"]["detected"] == true),
+        "the independent-transition statistic should read this stream as drift"
+    );
+    let blocked = run(100).await;
+    for entry in &blocked {
+        assert_eq!(
+            entry["version"], 0,
+            "tick {}: {}",
+            entry["tick"], entry["proxies"]["drift"]
+        );
+    }
 }
 
 #[tokio::test]
