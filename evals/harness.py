@@ -140,8 +140,9 @@ def deep_tasks(cfg: dict, quick: bool) -> tuple[dict[str, Task], str | None]:
     except Exception as e:  # noqa: BLE001 - any import failure means "skip with a note"
         return {}, f"evals.deep not importable ({type(e).__name__}: {e})"
     try:
-        names = list(deep.TASKS)
-        return {n: DeepTask(n, deep.TASKS[n], quick, cfg) for n in names}, None
+        specs = dict(deep.TASKS)
+        specs.update(getattr(deep, "CONTROLS", {}))
+        return {n: DeepTask(n, spec, quick, cfg) for n, spec in specs.items()}, None
     except Exception as e:  # noqa: BLE001
         return {}, f"evals.deep failed to describe its tasks ({type(e).__name__}: {e})"
 

@@ -1,9 +1,11 @@
 """Deep RL part of the evaluation suite: DQN on classic-control tasks whose physics drift.
 
-The harness (``evals/run.py``) uses exactly three names:
+The harness (``evals/run.py``) uses exactly four names:
 
 * ``TASKS``: task name → description (environment, drift, run length, DQN hyperparameters, the
   service features);
+* ``CONTROLS``: the stationary control of each task (``<task>_stationary``: the same learner and
+  environment with the initial physics throughout, ``control = True``);
 * ``tune_grid(task)``: the base configs a static learner is tuned over;
 * ``run_episode_task(task, method_cfg, base, seed, server_url, quick, drifting=True)``: one run.
 
@@ -21,7 +23,7 @@ import numpy as np
 
 from .envs import PATH_LENGTH, STATIONARY_FRAC
 
-__all__ = ["TASKS", "tune_grid", "run_episode_task", "session_config"]
+__all__ = ["TASKS", "CONTROLS", "spec_of", "tune_grid", "run_episode_task", "session_config"]
 
 _COMMON_DQN = {
     "hidden": 64, "batch": 64, "gamma": 0.99, "buffer": 20_000, "learning_starts": 1_000,
@@ -68,6 +70,23 @@ TASKS: dict[str, dict] = {
     },
 }
 
+# The stationary controls: the same environment and learner with the initial physics throughout,
+# so a schedule's false alarms (the learner's own policy change read as drift) are measured.
+CONTROLS: dict[str, dict] = {
+    f"{name}_stationary": dict(spec, control=True, env_task=name,
+                               drift=f"none: the initial physics of {name} throughout")
+    for name, spec in TASKS.items()
+}
+
+
+def spec_of(task: str) -> dict:
+    """The description of a deep task or of a stationary control."""
+    spec = TASKS.get(task) or CONTROLS.get(task)
+    if spec is None:
+        raise KeyError(f"unknown deep task {task!r}; known: {sorted(TASKS) + sorted(CONTROLS)}")
+    return spec
+
+
 # Session defaults for a 40k-step run (the harness' common block, when it sends one, wins).
 _SESSION_DEFAULTS = {"w1": 2000, "w2": 6000, "h": 500, "gamma": 0.99}
 _UPDATE_EVERY = 250  # transitions per POST (two per tick at h = 500)
@@ -79,8 +98,7 @@ def tune_grid(task: str) -> list[dict]:
     Three points keep the harness' tuning affordable (a full run is ~30–40 s of one core);
     ``tune_grid_wide`` adds ν = 2e-2.
     """
-    if task not in TASKS:
-        raise KeyError(f"unknown deep task {task!r}; known: {sorted(TASKS)}")
+    spec_of(task)
     return [{"lr": lr, "nu": 5e-3} for lr in (3e-4, 1e-3, 3e-3)]
 
 
@@ -90,10 +108,10 @@ def tune_grid_wide(task: str) -> list[dict]:
 
 
 def _base_values(task: str, base: dict) -> tuple[float, float, float]:
-    d = TASKS[task]["default_base"]
+    d = spec_of(task)["default_base"]
     lr = float(base.get("lr", base.get("eta", d["lr"])))
     nu = float(base.get("nu", d["nu"]))
-    lam = float(base.get("lambda", base.get("lam", TASKS[task]["dqn"]["lam"])))
+    lam = float(base.get("lambda", base.get("lam", spec_of(task)["dqn"]["lam"])))
     return lr, nu, lam
 
 
@@ -108,7 +126,7 @@ def session_config(task: str, method_cfg: dict, base: dict, seed: int) -> tuple[
     bounds from the base and gets none). Features are the raw observation (scaled by fixed
     constants), keyed by the task's quantiser; never a learned representation (SPEC §1.2).
     """
-    spec = TASKS[task]
+    spec = spec_of(task)
     lr, nu, lam = _base_values(task, base)
     if "session_config" in method_cfg:
         sc = copy.deepcopy(method_cfg["session_config"])
@@ -174,11 +192,9 @@ def run_episode_task(task: str, method_cfg: dict | None, base: dict, seed: int,
     end of each episode (``episode_end_step`` gives that step; ``drift_trace`` z and its speed
     every 100 steps), ``history`` the session's per-tick history (None when static).
     """
-    if task not in TASKS:
-        raise KeyError(f"unknown deep task {task!r}; known: {sorted(TASKS)}")
     from .dqn import DQNConfig, train
 
-    spec = TASKS[task]
+    spec = spec_of(task)
     lr, nu, lam = _base_values(task, base)
     dqn_kw = dict(spec["dqn"])
     dqn_kw.update({k: v for k, v in base.items() if k in DQNConfig.__dataclass_fields__
@@ -204,7 +220,8 @@ def run_episode_task(task: str, method_cfg: dict | None, base: dict, seed: int,
                                nu0=nu, lambda0=lam, apply=apply)
 
     try:
-        out = train(task, cfg, seed=seed, drifting=drifting, scheduler_factory=factory)
+        out = train(spec.get("env_task", task), cfg, seed=seed,
+                    drifting=drifting and not spec.get("control", False), scheduler_factory=factory)
         history = None
         if sess is not None:
             try:

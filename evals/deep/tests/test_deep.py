@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from evals.deep import TASKS, run_episode_task, session_config, tune_grid
+from evals.deep import CONTROLS, TASKS, run_episode_task, session_config, spec_of, tune_grid
 from evals.deep.envs import PHYSICS, drift_path, make_env
 
 
@@ -110,6 +110,20 @@ def test_a_quick_static_run(drifting):
     assert (max(abs(x) for x in r["true_drift"]) > 0) == drifting
     again = run_episode_task("cartpole", None, {"lr": 1e-3, "nu": 5e-3}, 1, None, True, drifting)
     assert again["curve"] == r["curve"]  # seeded end to end
+
+
+def test_a_stationary_control_keeps_the_initial_physics_even_when_asked_to_drift():
+    pytest.importorskip("torch")
+    assert sorted(CONTROLS) == sorted(f"{t}_stationary" for t in TASKS)
+    assert spec_of("acrobot_stationary")["control"] and not spec_of("acrobot").get("control")
+    r = run_episode_task("cartpole_stationary", None, {"lr": 1e-3, "nu": 5e-3}, 1, None, True,
+                         drifting=True)
+    assert len(r["true_drift"]) > 10 and max(abs(x) for x in r["true_drift"]) == 0
+    same = run_episode_task("cartpole", None, {"lr": 1e-3, "nu": 5e-3}, 1, None, True,
+                            drifting=False)
+    assert same["curve"] == r["curve"]
+    with pytest.raises(KeyError, match="unknown deep task"):
+        spec_of("pendulum")
 
 
 def test_a_quick_run_with_the_service():
