@@ -382,13 +382,15 @@ pub fn base_params(c: &SessionConfig) -> Params {
 }
 
 /// Whether `target` differs enough from the applied parameters to change the schedule: any
-/// return to base, or η moved by at least the relative `eta_hysteresis`.
+/// return to base, or η moved by at least the relative `eta_hysteresis` — leaving base
+/// included, since a step 2 % off base changes nothing but the learner's trajectory (measured:
+/// such a one-tick move on the stationary ring changed a run's regret by +9 to +11 %, as a
+/// different sample of the same learner).
 pub fn should_apply(config: &SessionConfig, applied: &Params, target: &Params) -> bool {
     if target == applied {
         return false;
     }
-    let base = base_params(config);
-    if *target == base || *applied == base {
+    if *target == base_params(config) {
         return true;
     }
     (target.eta / applied.eta).ln().abs() >= (1.0 + config.eta_hysteresis).ln()
@@ -483,6 +485,8 @@ mod tests {
         // Capped at eta_range·η0 and never above a per-visit gain of 1.
         assert_eq!(target_params(&c, &detected(1.0)).eta, 0.4);
         assert!(should_apply(&c, &base, &t));
+        // Leaving base needs the same relative move as any other change.
+        assert!(!should_apply(&c, &base, &with_eta(0.103)));
         assert!(!should_apply(&c, &with_eta(0.15), &with_eta(0.17)));
         assert!(should_apply(&c, &with_eta(0.15), &with_eta(0.19)));
         assert!(should_apply(&c, &with_eta(0.105), &base));
