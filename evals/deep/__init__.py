@@ -115,7 +115,8 @@ def _base_values(task: str, base: dict) -> tuple[float, float, float]:
     return lr, nu, lam
 
 
-def session_config(task: str, method_cfg: dict, base: dict, seed: int) -> tuple[dict, dict | None, tuple]:
+def session_config(task: str, method_cfg: dict, base: dict, seed: int,
+                   hold_steps: int | None = None) -> tuple[dict, dict | None, tuple]:
     """(session config, retry config or None, applied params) for ``method_cfg``.
 
     ``method_cfg`` is either a session config (``{"preset": "paper", "w1": …}``; an optional
@@ -123,7 +124,9 @@ def session_config(task: str, method_cfg: dict, base: dict, seed: int) -> tuple[
     "retry_session_config": …, "apply": […]}``. The base goes in as eta0/nu0/lambda0; unless the
     config names them, eta_min/eta_max = eta0/100, 100·eta0 and nu_min/nu_max = nu0/100,
     min(1, 100·nu0), so the server never clips the base (the ``tracking`` preset derives its own
-    bounds from the base and gets none). Features are the raw observation (scaled by fixed
+    bounds from the base and gets none); ``hold_steps`` (the run's ε-decay steps) is sent to
+    ``tracking`` sessions, which stay at base while the learner's own exploration moves its
+    data. Features are the raw observation (scaled by fixed
     constants), keyed by the task's quantiser; never a learned representation (SPEC §1.2).
     """
     spec = spec_of(task)
@@ -151,6 +154,9 @@ def session_config(task: str, method_cfg: dict, base: dict, seed: int) -> tuple[
             c.setdefault("nu_max", min(1.0, nu * 100))
         c.setdefault("lambda_max", max(lam * 100, c.get("lambda_max", 0.0) or 0.0))
         c.setdefault("seed", int(seed))
+        if hold_steps and c.get("preset") == "tracking":
+            # the learner's own exploration phase (ε decay), declared as the trainer knows it
+            c.setdefault("hold_steps", int(hold_steps))
         c.setdefault("features", {"vector": {"dim": spec["obs_dim"], "keying": dict(spec["keying"])}})
         return c
 
@@ -209,7 +215,8 @@ def run_episode_task(task: str, method_cfg: dict | None, base: dict, seed: int,
     if method_cfg is not None:
         if not server_url:
             raise ValueError("a method_cfg needs a server_url")
-        sc, retry, apply = session_config(task, method_cfg, base, seed)
+        sc, retry, apply = session_config(task, method_cfg, base, seed,
+                                          hold_steps=int(cfg.eps_frac * cfg.n_steps))
         sess = _create_session(server_url, sc, retry)
 
         def factory(agent):

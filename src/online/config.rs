@@ -377,6 +377,10 @@ config_fields! {
     /// state is autocorrelated; 1 treats every transition as independent). A window holds
     /// w1/block_steps blocks, so keep it well below w1.
     block_steps: u64 = 100,
+    /// `tracking`: the schedule stays at base before this step — the trainer's own exploration
+    /// phase (e.g. DQN's ε decay), when its changing policy moves every key's data. The signal
+    /// is still computed and reported.
+    hold_steps: u64 = 0,
 }
 
 /// A bound the service derived from a base value the trainer sent (reported at creation, so a
@@ -626,6 +630,12 @@ impl SessionConfig {
         }
         finite_pos("kappa", c.kappa)?;
         finite_nonneg("eta_hysteresis", c.eta_hysteresis)?;
+        if c.hold_steps > crate::online::batch::MAX_STEP {
+            return Err(invalid(
+                "hold_steps",
+                format!("must be ≤ 2^62, got {}", c.hold_steps),
+            ));
+        }
         if c.block_steps == 0 || c.block_steps > 1 << 40 {
             return Err(invalid(
                 "block_steps",

@@ -577,7 +577,11 @@ impl Session {
                 applied
             }
             Policy::Tracking => {
-                let target = tracking::target_params(&c, &self.tracker.signal);
+                let target = if t < c.hold_steps {
+                    tracking::base_params(&c)
+                } else {
+                    tracking::target_params(&c, &self.tracker.signal)
+                };
                 let applied = tracking::should_apply(&c, &self.applied, &target);
                 if applied {
                     self.applied = target;

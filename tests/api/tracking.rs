@@ -110,6 +110,17 @@ async fn a_drift_raises_eta_inside_its_safe_range_and_nothing_else() {
         let multiplier = f(&entry["multipliers"]["eta"]);
         assert!((multiplier - eta / 0.02).abs() < 1e-12);
     }
+    // Held at base before `hold_steps` (the trainer's exploration phase), then the same drift.
+    let mut held_config = tracking_config(0.02);
+    held_config["hold_steps"] = json!(9_000);
+    let (_, held) = run(&app, held_config, &stream).await;
+    for (entry, free) in held.iter().zip(&history) {
+        if f(&entry["tick"]) < 9_000.0 {
+            assert_eq!(f(&entry["eta"]), 0.02, "tick {}", entry["tick"]);
+            assert_eq!(entry["proxies"]["drift"], free["proxies"]["drift"]);
+        }
+    }
+    assert!(f(&held.last().expect("ticks")["eta"]) > 0.02);
     // The hysteresis on η keeps changes rare: far fewer updates than ticks.
     let updates = history.iter().filter(|e| e["applied"] == true).count();
     assert!(

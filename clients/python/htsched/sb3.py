@@ -281,6 +281,12 @@ class HTSchedCallback(BaseCallback):
         assert self._lr is not None
         cfg.setdefault("eta0", float(self._lr.base(1.0)))
         cfg.setdefault("nu0", float(self._lr.tau0))
+        # DQN's ε decay is the learner's own exploration phase: its changing policy moves the
+        # data of every key, which the tracking policy must not read as drift.
+        fraction = getattr(self.model, "exploration_fraction", None)
+        total = int(getattr(self.model, "_total_timesteps", 0) or 0)
+        if fraction is not None and total > 0:
+            cfg.setdefault("hold_steps", int(float(fraction) * total))
         out = self._call(lambda: self.client.create_session(  # type: ignore[union-attr]
             config=cfg, id=self.session_id, labels=self.labels), n=0, raw=True)
         if out is not None:

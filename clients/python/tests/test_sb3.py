@@ -130,6 +130,8 @@ def test_dqn_streams_every_step_and_applies_the_schedule(client, callbacks):
     assert detail["snapshots_total"] == 1_500 // 50  # one combined snapshot per request
     assert cb.failures == 0 and cb.dropped == 0 and cb.lost == 0
     assert cb.session.config["eta0"] == LR and cb.session.config["nu0"] == TAU
+    # the ε decay (exploration_fraction of the run) is declared as the learner's own phase
+    assert cb.session.config["hold_steps"] == int(model.exploration_fraction * 1_500)
 
     sched = cb.session.schedule()
     assert sched["version"] > 0 and cb.version == sched["version"]
