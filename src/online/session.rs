@@ -500,7 +500,7 @@ impl Session {
         }
         let windows = &self.windows;
         self.tracker
-            .update(keys.iter().map(|&k| windows.key_stats(k)), &self.config);
+            .update(keys.iter().map(|&k| windows.key_stats(k)), &self.config, t);
         let c = &self.config;
         (
             aggregate(&mut dr, &w, c.key_aggregate, c.key_quantile),

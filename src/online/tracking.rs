@@ -37,7 +37,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::online::config::SessionConfig;
+use crate::online::config::{Features, SessionConfig};
 use crate::online::schedule::Params;
 use crate::online::window::KeyStats;
 
@@ -51,6 +51,8 @@ const DETERMINISTIC: f64 = 1e-12;
 /// Noise that appeared where the rewards were deterministic reads as this ratio (the floor of η
 /// then decides the step).
 const MAX_NOISE_RATIO: f64 = 1e6;
+/// The smallest ρ reference of a vector session (a deterministic start reads ρ = 0).
+const MIN_RATIO_REFERENCE: f64 = 1e-12;
 /// Keys whose reference variance is remembered; later keys enter no noise ratio (memory bound).
 pub const MAX_REFERENCE_KEYS: usize = 65_536;
 
@@ -80,6 +82,9 @@ pub struct DriftSignal {
     pub smoothed_noise_ratio: f64,
     /// The step's multiplier for the added noise, (noise_ratio_on/k̃)^{1/3} above the band, else 1.
     pub noise_multiplier: f64,
+    /// Vector sessions: ρ̃ at the first tick after `hold_steps`, against which the drift's step
+    /// is scaled (a network's η is not a per-visit gain); null for tabular sessions.
+    pub ratio_reference: Option<f64>,
 }
 
 impl Default for DriftSignal {
@@ -98,6 +103,7 @@ impl Default for DriftSignal {
             noise_ratio: None,
             smoothed_noise_ratio: 1.0,
             noise_multiplier: 1.0,
+            ratio_reference: None,
         }
     }
 }
@@ -238,11 +244,12 @@ fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
 }
 
 impl Tracker {
-    /// Update the signal with a tick's keys and return it.
+    /// Update the signal with tick `step`'s keys and return it.
     pub fn update(
         &mut self,
         keys: impl IntoIterator<Item = KeyStats>,
         config: &SessionConfig,
+        step: u64,
     ) -> &DriftSignal {
         let keys: Vec<KeyStats> = keys.into_iter().collect();
         let noise = self.noise_ratio(&keys);
@@ -274,6 +281,10 @@ impl Tracker {
             };
         }
         s.gain = (4.0 * s.smoothed_ratio).cbrt().min(1.0);
+        let vector = matches!(config.features, Features::Vector(_));
+        if vector && s.ratio_reference.is_none() && self.defined > 0 && step >= config.hold_steps {
+            s.ratio_reference = Some(s.smoothed_ratio.max(MIN_RATIO_REFERENCE));
+        }
         s.detected = if s.detected {
             s.smoothed_z >= config.drift_z_off
         } else {
@@ -354,11 +365,15 @@ pub fn target_params(config: &SessionConfig, signal: &DriftSignal) -> Params {
     }
     // A per-visit gain above 1 overshoots every target, so the tracking step never asks for one;
     // drift alone never lowers the step (the noise multiplier does that).
-    let drift_eta = if signal.detected {
-        (c.kappa * signal.gain).min(1.0).max(c.eta0).min(c.eta_max)
-    } else {
-        c.eta0
-    };
+    let drift_eta = match (signal.detected, signal.ratio_reference) {
+        (false, _) => c.eta0,
+        // Tabular: η is the per-visit gain, so the tracking gain is the step itself.
+        (true, None) => (c.kappa * signal.gain).min(1.0),
+        // Vector: the same law relative to the stream the base was chosen on.
+        (true, Some(reference)) => c.eta0 * (signal.smoothed_ratio / reference).cbrt(),
+    }
+    .max(c.eta0)
+    .min(c.eta_max);
     let eta = (drift_eta * signal.noise_multiplier).clamp(c.eta_min, c.eta_max);
     let budget = (c.budget0 as f64 * drift_eta / c.eta0)
         .round()
@@ -513,16 +528,16 @@ mod tests {
         let c = SessionConfig::resolve(&serde_json::from_str(r#"{"preset":"tracking"}"#).unwrap())
             .unwrap();
         let mut t = Tracker::default();
-        let s = t.update([keyed(1, 1.0), keyed(2, 3.0)], &c);
+        let s = t.update([keyed(1, 1.0), keyed(2, 3.0)], &c, 0);
         assert_eq!(s.noise_ratio, Some(1.0));
         assert_eq!(s.noise_multiplier, 1.0);
         // Both variances ×4 (weights 20 each): k = 4; EMA 0.7·1 + 0.3·4 = 1.9, inside the band.
-        let s = t.update([keyed(1, 4.0), keyed(2, 12.0)], &c);
+        let s = t.update([keyed(1, 4.0), keyed(2, 12.0)], &c, 0);
         assert!((s.noise_ratio.unwrap() - 4.0).abs() < 1e-12);
         assert!((s.smoothed_noise_ratio - 1.9).abs() < 1e-12);
         assert_eq!(s.noise_multiplier, 1.0);
         // A third key enters with its own reference and counts as unchanged: k = (80+80+20)/(60).
-        let s = t.update([keyed(1, 4.0), keyed(2, 12.0), keyed(3, 1.0)], &c);
+        let s = t.update([keyed(1, 4.0), keyed(2, 12.0), keyed(3, 1.0)], &c, 0);
         let k = (20.0 * 4.0 + 20.0 * 12.0 + 20.0) / (20.0 * 1.0 + 20.0 * 3.0 + 20.0);
         let smoothed = 0.7 * 1.9 + 0.3 * k;
         assert!((s.smoothed_noise_ratio - smoothed).abs() < 1e-12);
@@ -530,9 +545,9 @@ mod tests {
         assert_eq!(t.reference.len(), 3);
         // Rewards scaled by 100: the same ratio.
         let mut u = Tracker::default();
-        u.update([keyed(1, 1e4), keyed(2, 3e4)], &c);
+        u.update([keyed(1, 1e4), keyed(2, 3e4)], &c, 0);
         assert!(
-            (u.update([keyed(1, 4e4), keyed(2, 12e4)], &c)
+            (u.update([keyed(1, 4e4), keyed(2, 12e4)], &c, 0)
                 .noise_ratio
                 .unwrap()
                 - 4.0)
@@ -550,9 +565,9 @@ mod tests {
         assert!((c.eta_min - 0.05).abs() < 1e-15);
         let mut t = Tracker::default();
         // Deterministic rewards at first, noisy later: the largest ratio, η at eta0/2.
-        t.update([keyed(1, 0.0), keyed(2, 0.0)], &c);
+        t.update([keyed(1, 0.0), keyed(2, 0.0)], &c, 0);
         for _ in 0..3 {
-            t.update([keyed(1, 0.5), keyed(2, 0.0)], &c);
+            t.update([keyed(1, 0.5), keyed(2, 0.0)], &c, 0);
         }
         assert_eq!(t.signal.noise_ratio, Some(MAX_NOISE_RATIO));
         assert!(!t.signal.detected);
@@ -577,5 +592,49 @@ mod tests {
             ..DriftSignal::default()
         };
         assert_eq!(target_params(&c, &slow).eta, 0.1);
+    }
+
+    #[test]
+    fn a_vector_session_scales_eta_by_the_drift_against_its_reference() {
+        let c = SessionConfig::resolve(
+            &serde_json::from_str(
+                r#"{"preset":"tracking","eta0":0.001,"features":{"vector":{"dim":2}}}"#,
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        let signal = |ratio: f64| DriftSignal {
+            detected: true,
+            smoothed_ratio: ratio,
+            gain: (4.0 * ratio).cbrt().min(1.0),
+            ratio_reference: Some(0.01),
+            ..DriftSignal::default()
+        };
+        // ρ̃ 8× the reference: twice the base (the absolute target 3·(0.32)^{1/3} would be 2.0,
+        // far above any Adam step, and saturate at the cap).
+        assert!((target_params(&c, &signal(0.08)).eta - 0.002).abs() < 1e-15);
+        assert_eq!(target_params(&c, &signal(1e3)).eta, 0.004);
+        assert_eq!(target_params(&c, &signal(0.001)).eta, 0.001);
+        // The reference is taken at the first defined tick at or after hold_steps.
+        let held = SessionConfig::resolve(
+            &serde_json::from_str(
+                r#"{"preset":"tracking","hold_steps":1000,"features":{"vector":{"dim":2}}}"#,
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        let mut t = Tracker::default();
+        let moved = || KeyStats {
+            dp2: 0.5,
+            tr_r: 1.0,
+            tr_o: 1.0,
+            vmp_r: 0.1,
+            vmp_o: 0.1,
+            ..stats(10.0, 1.0, 1.0, 1.0)
+        };
+        t.update([moved()], &held, 500);
+        assert_eq!(t.signal.ratio_reference, None);
+        t.update([moved()], &held, 1000);
+        assert_eq!(t.signal.ratio_reference, Some(t.signal.smoothed_ratio));
     }
 }
