@@ -1,10 +1,12 @@
-//! Times one certificate of a benchmark path and prints its metadata and summary:
-//! `cargo run --release --example time_certify -- dense SEED S A KNOTS [refine]`
-//! `cargo run --release --example time_certify -- sparse SEED S NNZ KNOTS [refine]`
+//! Times one certificate of a benchmark path and prints its metadata and summary, and on
+//! standard error the engine's estimate of its size (what a server checks against its
+//! `certify.max_*` limits; compare `bytes` with the peak RSS of `/usr/bin/time -v`):
+//! `cargo run --release --example time_certify -- dense SEED S A KNOTS [refine [grid]]`
+//! `cargo run --release --example time_certify -- sparse SEED S NNZ KNOTS [refine [grid]]`
 //! faer uses every core unless `FAER_THREADS` says otherwise (1 is the server's default).
 
 use htsched::certify::testing::{random_dense_path, random_sparse_ring_path};
-use htsched::certify::{certify, NoProgress};
+use htsched::certify::{assess, certify, NoProgress};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -25,6 +27,18 @@ fn main() {
     if let Some(r) = args.get(5) {
         path.options.refine = Some(r.parse().expect("refine"));
     }
+    if let Some(g) = args.get(6) {
+        path.options.grid = Some(g.parse().expect("grid"));
+    }
+    let estimate = assess(&path).expect("a valid path");
+    eprintln!(
+        "estimate: {} points, {} solves, work {}, {:.1} MiB, cost {:.2e}",
+        estimate.points,
+        estimate.solves,
+        estimate.work,
+        estimate.bytes as f64 / (1 << 20) as f64,
+        estimate.cost
+    );
     if let Some(n) = std::env::var("FAER_THREADS")
         .ok()
         .and_then(|v| v.parse().ok())

@@ -87,6 +87,13 @@ pub struct CertifyConfig {
     pub keep_finished: usize,
     /// Threads faer may use inside one solve.
     pub faer_threads: usize,
+    /// MDP solves one job may make: its planned evaluation points are checked at submission
+    /// (422 past it), and the solves it actually makes (kinks add some) while it runs.
+    pub max_solves: u64,
+    /// Planned solves × S × A of one job (422 past it).
+    pub max_work: u64,
+    /// Predicted peak memory of one job in bytes (422 past it).
+    pub max_job_bytes: u64,
 }
 
 impl Default for CertifyConfig {
@@ -96,6 +103,9 @@ impl Default for CertifyConfig {
             queue_capacity: 8,
             keep_finished: 256,
             faer_threads: 1,
+            max_solves: 1_000_000,
+            max_work: 200_000_000,
+            max_job_bytes: 2 << 30,
         }
     }
 }
@@ -119,15 +129,48 @@ impl Default for LogConfig {
 }
 
 #[derive(Debug, thiserror::Error)]
-#[error("configuration: {0}")]
-pub struct ConfigError(#[from] Box<figment::Error>);
+pub enum ConfigError {
+    /// The file or the environment could not be read or does not parse (names the key).
+    #[error("configuration: {0}")]
+    Load(#[from] Box<figment::Error>),
+    /// A value parses but is out of range.
+    #[error("configuration: `{key}`: {message}")]
+    Invalid { key: String, message: String },
+}
+
+fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key: key.to_owned(),
+        message: message.into(),
+    }
+}
 
 impl Config {
-    /// Defaults, then `file` (if given), then the environment.
+    /// Defaults, then `file` (if given), then the environment; then [`Config::validate`].
     pub fn load(file: Option<&Path>) -> Result<Config, ConfigError> {
-        Self::figment(file)
+        let config: Config = Self::figment(file)
             .extract()
-            .map_err(|e| ConfigError(Box::new(e)))
+            .map_err(|e| ConfigError::Load(Box::new(e)))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Values that parse but make no sense, refused by key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let c = &self.certify;
+        for (key, value) in [
+            ("certify.max_solves", c.max_solves),
+            ("certify.max_work", c.max_work),
+            ("certify.max_job_bytes", c.max_job_bytes),
+        ] {
+            if value == 0 {
+                return Err(invalid(
+                    key,
+                    "must be at least 1 (0 would refuse every certificate)",
+                ));
+            }
+        }
+        Ok(())
     }
 
     fn figment(file: Option<&Path>) -> Figment {
@@ -189,6 +232,16 @@ mod tests {
         let mut expected = Config::default();
         expected.server.bind = "0.0.0.0:8080".into();
         assert_eq!(config, expected);
+    }
+
+    #[test]
+    fn a_zero_certificate_limit_is_refused_by_key() {
+        figment::Jail::expect_with(|jail| {
+            jail.set_env("HTSCHED_CERTIFY__MAX_SOLVES", "0");
+            let err = Config::load(None).unwrap_err();
+            assert!(err.to_string().contains("certify.max_solves"), "{err}");
+            Ok(())
+        });
     }
 
     #[test]

@@ -19,6 +19,7 @@ use utoipa_axum::router::OpenApiRouter;
 
 use crate::api;
 use crate::certify::jobs::JobQueue;
+use crate::certify::Limits;
 use crate::config::Config;
 use crate::metrics::Metrics;
 use crate::online::{SessionStore, StoreLimits};
@@ -59,7 +60,12 @@ impl AppState {
         .with_history_len(config.limits.history_len);
         let metrics = Arc::new(Metrics::new(config.metrics.per_session));
         let certificates = JobQueue::new(config.certify.workers, config.certify.queue_capacity)
-            .with_keep_finished(config.certify.keep_finished);
+            .with_keep_finished(config.certify.keep_finished)
+            .with_limits(Limits {
+                max_solves: config.certify.max_solves,
+                max_work: config.certify.max_work,
+                max_bytes: config.certify.max_job_bytes,
+            });
         certificates.set_observer(metrics.clone());
         AppState {
             metrics,
@@ -203,10 +209,14 @@ impl Application {
     ) -> std::io::Result<()> {
         tracing::info!(addr = %self.local_addr(), "htsched listening");
         let shutdown = self.state.shutdown.clone();
+        let certificates = self.state.certificates.clone();
         axum::serve(self.listener, self.router)
             .with_graceful_shutdown(async move {
                 signal.await;
                 shutdown.trigger();
+                // Running certificates stop at their next checkpoint (well within a second),
+                // so `?wait=true` requests answer and the drain is not held up by a job.
+                certificates.shutdown();
             })
             .await
     }

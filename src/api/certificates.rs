@@ -5,8 +5,11 @@
 //! serialising a certificate, rendering a report and building the ring example all go to
 //! `spawn_blocking`; certificates themselves run on the pool's own threads.
 //!
-//! `POST /v1/certificates?wait=true` answers 200 with the certificate when the path is small —
-//! an estimated cost of at most [`WAIT_COST_LIMIT`] (see [`estimated_cost`], about 2 s of one
+//! Before a job is queued its size is estimated ([`engine::assess`]: evaluation points, solves,
+//! solves × S × A, bytes) and checked against the server's `certify.max_*` limits: over one, the
+//! answer is 422 `over_limit` naming the input option to lower in `field` and the limit in the
+//! message. `POST /v1/certificates?wait=true` answers 200 with the certificate when the path is
+//! small — an estimated cost of at most [`WAIT_COST_LIMIT`] (`Estimate::cost`, about 2 s of one
 //! core in a release build) — and it finishes within [`WAIT_TIME_LIMIT`]; otherwise it answers
 //! 202 like a plain `POST`.
 
@@ -27,17 +30,15 @@ use crate::certify::jobs::{
     JobError, JobFailure, JobObserver, JobOutcome, JobQueue, JobSnapshot, JobStatus,
 };
 use crate::certify::report::{self, ReportOptions};
-use crate::certify::{self as engine, PathInput, PathSpec, RingRegime};
+use crate::certify::{self as engine, PathInput, RingRegime};
 use crate::metrics::Metrics;
 use crate::startup::AppState;
 
 /// Largest estimated cost that `?wait=true` waits for: ≈ 2 s of one core in a release build
-/// (one cost unit measured at ≈ 0.1 ns, see [`estimated_cost`]).
+/// (one cost unit measured at ≈ 0.1 ns, see [`engine::Estimate::cost`]).
 pub const WAIT_COST_LIMIT: f64 = 2e10;
 /// Longest a `?wait=true` request waits before answering 202 anyway.
 pub const WAIT_TIME_LIMIT: Duration = Duration::from_secs(20);
-/// The engine's default `grid` (SPEC §2.1) for the cost estimate when the input leaves it unset.
-const DEFAULT_GRID: usize = 8;
 /// Largest ring example served: numbers in its transition tensors, n²·3·k. Past it the JSON
 /// would outgrow the default body limit and could not be posted back.
 pub const MAX_RING_NUMBERS: usize = 4_000_000;
@@ -50,32 +51,6 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(get_certificate, delete_certificate))
         .routes(routes!(certificate_report))
         .routes(routes!(ring_example))
-}
-
-/// Rough work of a certificate, for deciding what `?wait=true` waits for (never to refuse):
-///
-///   P·S²·A + 80 000·P + 730·K·S²·A,   P = (K − 1)·grid·refine evaluation points
-///
-/// in units of ≈ 0.1 ns of one core. Per point the engine forms Q, Q' and Q'' (three passes over
-/// the S²·A kernel entries, batched over the segment) plus a fixed overhead; per knot it
-/// validates, copies and hashes the kernel, and factorises once per segment and policy. Fitted
-/// to `FAER_THREADS=1 examples/time_certify dense 1 S A K` (default refine 16): S = 20, 40, 80,
-/// 160, 500, 1000 (A = 3; K = 21, 21, 11, 6, 5, 3) took 0.019, 0.045, 0.036, 0.045, 0.31,
-/// 0.76 s against 0.023, 0.029, 0.028, 0.044, 0.32, 0.74 s predicted, and S = 1000, A = 4,
-/// K = 11 took 3.3 s against 3.8 s. Sparse kernels are cheaper than this.
-pub fn estimated_cost(input: &PathInput) -> f64 {
-    let knots = match &input.path {
-        PathSpec::Knots { knots, .. } | PathSpec::Samples { knots } => knots.len(),
-    };
-    let grid = input.options.grid.unwrap_or(DEFAULT_GRID).max(1) as f64;
-    let refine = input
-        .options
-        .refine
-        .unwrap_or_else(|| engine::options::default_refine(input.n_states).0)
-        .max(1) as f64;
-    let entries = (input.n_states * input.n_states * input.n_actions) as f64;
-    let points = knots.saturating_sub(1).max(1) as f64 * grid * refine;
-    points * entries + 80_000.0 * points + 730.0 * knots as f64 * entries
 }
 
 /// Metrics of SPEC §1.7 fed by the pool.
@@ -180,6 +155,9 @@ fn job_error(error: JobError) -> ApiError {
             ApiError::new(StatusCode::TOO_MANY_REQUESTS, "queue_full", message)
                 .with_field("certify.queue_capacity")
         }
+        JobError::ShuttingDown => {
+            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "shutting_down", message)
+        }
         JobError::WorkerSpawn { .. } => ApiError::internal(message),
     }
 }
@@ -219,11 +197,16 @@ async fn json_off_runtime<T: Serialize + Send + 'static>(
 /// Parse the uploaded path, naming the JSON path of the first error, then validate it with the
 /// engine (which names τ, state, action and field).
 pub fn parse_path_input(bytes: &[u8]) -> Result<PathInput, ApiError> {
+    parse_and_assess(bytes).map(|(input, _)| input)
+}
+
+/// [`parse_path_input`], and the engine's estimate of the job's size.
+pub fn parse_and_assess(bytes: &[u8]) -> Result<(PathInput, engine::Estimate), ApiError> {
     // Fast path: plain serde_json. Only a refused body is decoded again with path tracking,
     // which costs about a third more on a large dense path.
     if let Ok(input) = serde_json::from_slice::<PathInput>(bytes) {
-        engine::validate(&input)?;
-        return Ok(input);
+        let estimate = engine::assess(&input)?;
+        return Ok((input, estimate));
     }
     let mut deserializer = serde_json::Deserializer::from_slice(bytes);
     let input: PathInput =
@@ -263,8 +246,8 @@ pub fn parse_path_input(bytes: &[u8]) -> Result<PathInput, ApiError> {
             format!("invalid path JSON: {e}"),
         )
     })?;
-    engine::validate(&input)?;
-    Ok(input)
+    let estimate = engine::assess(&input)?;
+    Ok((input, estimate))
 }
 
 /// The knots of either path kind, for locating errors inside them.
@@ -419,8 +402,9 @@ fn accepted(job: &JobSnapshot, note: Option<String>) -> Response {
         (status = 400, description = "Malformed JSON or a bad query"),
         (status = 413, description = "Body above the server's limit"),
         (status = 415, description = "Not JSON"),
-        (status = 422, description = "Invalid path: the message names τ, state, action and field"),
+        (status = 422, description = "Invalid path (`invalid_input`: the message names τ, state, action and field), or a job over the server's limits (`over_limit`: `field` names the option to lower, the message the `certify.max_solves`, `certify.max_work` or `certify.max_job_bytes` limit)"),
         (status = 429, description = "The certificate pool is full; retry later"),
+        (status = 503, description = "The server is shutting down"),
     )
 )]
 pub async fn submit_certificate(
@@ -434,11 +418,12 @@ pub async fn submit_certificate(
     })?;
     check_json_content_type(&headers)?;
     let body = body.map_err(body_error)?;
-    let input = tokio::task::spawn_blocking(move || parse_path_input(&body))
+    let (input, estimate) = tokio::task::spawn_blocking(move || parse_and_assess(&body))
         .await
         .map_err(blocking_failed)??;
-    let cost = estimated_cost(&input);
     let queue = pool(&state);
+    queue.limits().check(&estimate)?;
+    let cost = estimate.cost;
     let job = queue.submit(input).map_err(job_error)?;
     if !query.wait {
         return Ok(accepted(&job, None));
@@ -480,21 +465,24 @@ fn failed_job(id: &str, error: Option<JobFailure>) -> ApiError {
         field: None,
     });
     match error.code {
-        "invalid_input" | "unsupported" => {
-            let api = ApiError::new(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                if error.code == "invalid_input" {
-                    "invalid_input"
-                } else {
-                    "unsupported"
-                },
-                error.message,
-            );
+        "invalid_input" | "unsupported" | "over_limit" => {
+            let code = match error.code {
+                "invalid_input" => "invalid_input",
+                "unsupported" => "unsupported",
+                _ => "over_limit",
+            };
+            let api = ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, code, error.message);
             match error.field {
                 Some(field) => api.with_field(field),
                 None => api,
             }
         }
+        // stopped by the server's shutdown while the client waited
+        "cancelled" => ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "cancelled",
+            format!("certificate job {id} was cancelled: {}", error.message),
+        ),
         _ => ApiError::internal(format!(
             "certificate job {id} failed: {} ({})",
             error.message, error.code
@@ -798,47 +786,5 @@ mod tests {
         let root = serde_json::json!({"a": {"b": [[1, 2], [3, {"c": 4}]]}});
         assert_eq!(navigate(&root, "a.b[1][1].c"), Some(&serde_json::json!(4)));
         assert_eq!(navigate(&root, "a.b[2]"), None);
-    }
-
-    #[test]
-    fn the_cost_estimate_grows_with_points_and_kernel_entries() {
-        let input = |k: usize, s: usize, grid: Option<usize>| -> PathInput {
-            let knot = serde_json::json!({
-                "tau": 0.0,
-                "rewards": vec![vec![0.0; 2]; s],
-                "transitions": vec![vec![vec![1.0 / s as f64; s]; 2]; s],
-            });
-            serde_json::from_value(serde_json::json!({
-                "gamma": 0.9, "n_states": s, "n_actions": 2,
-                "path": {"kind": "knots", "knots": vec![knot; k]},
-                "options": {"grid": grid},
-            }))
-            .unwrap()
-        };
-        // P·S²A + 80000·P + 730·K·S²A with P = (K−1)·grid·16 (the default refine)
-        let cost = |k: f64, s: f64, grid: f64| {
-            let (p, e) = ((k - 1.0) * grid * 16.0, s * s * 2.0);
-            p * e + 8e4 * p + 730.0 * k * e
-        };
-        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b;
-        assert!(close(
-            estimated_cost(&input(2, 2, None)),
-            cost(2.0, 2.0, 8.0)
-        ));
-        assert!(close(
-            estimated_cost(&input(3, 2, None)),
-            cost(3.0, 2.0, 8.0)
-        ));
-        assert!(close(
-            estimated_cost(&input(2, 2, Some(4))),
-            cost(2.0, 2.0, 4.0)
-        ));
-        assert!(close(
-            estimated_cost(&input(2, 24, None)),
-            cost(2.0, 24.0, 8.0)
-        ));
-        // the dense benchmark (S = 1000, A = 4, 11 knots) is not small: ≈ 4 s
-        let big = (10.0 * 8.0 * 16.0) * 4e6 + 8e4 * 1280.0 + 730.0 * 11.0 * 4e6;
-        assert!(big > WAIT_COST_LIMIT);
     }
 }

@@ -116,6 +116,10 @@ impl From<CertifyError> for ApiError {
             CertifyError::Unsupported { .. } => {
                 ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "unsupported", message)
             }
+            CertifyError::OverLimit { field, .. } => {
+                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "over_limit", message)
+                    .with_field(field)
+            }
             CertifyError::Numerical { .. } => ApiError::internal(message),
             CertifyError::Cancelled => ApiError::new(StatusCode::CONFLICT, "cancelled", message),
         }

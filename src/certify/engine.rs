@@ -16,6 +16,7 @@ use std::time::Instant;
 
 use sha2::{Digest, Sha256};
 
+use super::budget::{self, Estimate, Limits};
 use super::dual_norm::DualNorm;
 use super::ellipsoid::ellipsoid_and_cone;
 use super::error::Result;
@@ -32,7 +33,7 @@ use super::output::{
 use super::path::{Model, ROW_SUM_TOL};
 use super::solver::{Solver, SOLVE_TOL, TIE_TOL};
 use super::tubes::{coverage, cumulative_upper, reach, true_extent, verified_safe, Order};
-use super::{Progress, ENGINE_VERSION};
+use super::{checkpoint, Progress, ENGINE_VERSION};
 
 /// Sub-intervals of each Φ window (SPEC: ≥ 64 solves per window).
 pub const PHI_SUBINTERVALS: usize = 64;
@@ -124,24 +125,26 @@ fn json<T: serde::Serialize + ?Sized>(x: &T) -> String {
     serde_json::to_string(x).expect("a parsed input serialises")
 }
 
-/// Validation only.
-pub fn validate(input: &PathInput) -> Result<()> {
+/// Validation, and the estimate of the job's size.
+pub fn validate(input: &PathInput) -> Result<Estimate> {
     let model = Model::new(input)?;
-    options::resolve(input, &model)?;
+    let opts = options::resolve(input, &model)?;
     DualNorm::new(&input.metric, model.n_states)?;
-    Ok(())
+    Ok(budget::estimate(input, &model, &opts))
 }
 
 fn below(bound: f64, truth: f64) -> bool {
     bound < truth * (1.0 - 1e-9) - 1e-12
 }
 
-/// The whole certificate.
-pub fn run(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
+/// The whole certificate, held to `limits` (checked on the estimate first, then on the solves
+/// as they are made).
+pub fn run(input: &PathInput, progress: &dyn Progress, limits: &Limits) -> Result<Certificate> {
     let start = Instant::now();
     let model = Model::new(input)?;
     let opts = options::resolve(input, &model)?;
     let dual = DualNorm::new(&input.metric, model.n_states)?;
+    limits.check(&budget::estimate(input, &model, &opts))?;
     let validate_ms = ms_since(start);
     progress.report(0.01);
     let validated = Validated {
@@ -149,6 +152,7 @@ pub fn run(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
         model: &model,
         opts: &opts,
         dual: &dual,
+        limits,
         start,
         validate_ms,
     };
@@ -196,6 +200,7 @@ struct Validated<'j, 'a> {
     model: &'j Model<'a>,
     opts: &'j options::Options,
     dual: &'j DualNorm,
+    limits: &'j Limits,
     start: Instant,
     validate_ms: f64,
 }
@@ -209,11 +214,12 @@ impl Validated<'_, '_> {
             model,
             opts,
             dual,
+            limits,
             start,
             validate_ms,
         } = *self;
         let (S, A, g) = (model.n_states, model.n_actions, model.gamma);
-        let mut solver = Solver::new(model);
+        let mut solver = Solver::new(model).with_guard(progress, limits.max_solves);
         let w = walk(&mut solver, dual, opts, progress, (0.02, 0.85))?;
         let mut kinks: Vec<Kink> = w.kinks;
         let clock = Instant::now();
@@ -380,6 +386,7 @@ impl Validated<'_, '_> {
         let mut tubes = Vec::new();
         let mut gap_safe = Vec::new();
         for (oi, &t_o) in opts.tube_origins.iter().enumerate() {
+            checkpoint(progress)?;
             let o_lo = tau.partition_point(|&x| x < t_o).min(tau.len() - 1);
             let o_hi = tau
                 .partition_point(|&x| x <= t_o)

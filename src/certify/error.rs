@@ -14,6 +14,14 @@ pub enum CertifyError {
     /// A solve failed (singular system, residual above tolerance) (500).
     #[error("numerical failure: {message}")]
     Numerical { message: String },
+    /// The job would exceed (or, running, did exceed) a limit the caller set: `field` names the
+    /// input option that drives it, `limit` the limit (a `certify.*` config key) (422).
+    #[error("over a limit at `{field}`: {message}")]
+    OverLimit {
+        field: String,
+        limit: &'static str,
+        message: String,
+    },
     /// The caller asked to stop ([`super::Progress::cancelled`]): a deleted job, or shutdown.
     #[error("cancelled before it finished")]
     Cancelled,

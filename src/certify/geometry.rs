@@ -20,6 +20,7 @@
 
 use std::time::Instant;
 
+use super::budget::batch_points;
 use super::dual_norm::{oscillation, DualNorm};
 use super::error::Result;
 use super::input::Interpolation;
@@ -480,44 +481,57 @@ fn walk_within(
     let mut n_coarse = 0;
     let mut warm: Option<Vec<usize>> = None;
     let total = planned.len().max(1);
-    // one segment at a time: its planned points are solved and differentiated as one batch
-    for batch in planned.chunk_by(|a, b| a.seg == b.seg) {
-        checkpoint(progress)?;
-        let loci: Vec<Locus> = batch.iter().map(|p| model.locus_on(p.tau, p.seg)).collect();
-        let sols = w.solver.solve_many(&loci, warm.as_deref())?;
-        // the planned points in order, each preceded by the event brackets since the last one
-        let mut entries: Vec<(Solution, NodeKind, Option<usize>)> = Vec::new();
-        let mut last_planned: Option<usize> = None;
-        for (p, sol) in batch.iter().zip(sols) {
-            if let Some(a) = last_planned {
-                let events = w.between(&entries[a].0, &sol)?;
-                entries.extend(events.into_iter().map(|(s, k)| (s, k, None)));
-            }
-            let coarse = if p.coarse {
-                n_coarse += 1;
-                if opts.include_q {
-                    coarse_q.push(sol.q.clone());
+    // one segment at a time, its planned points solved and differentiated in batches of at most
+    // `budget::BATCH_BYTES` (one batch per segment on every ordinary path); each batch is a
+    // cancellation checkpoint, and the solver checks inside its own loops too
+    for segment in planned.chunk_by(|a, b| a.seg == b.seg) {
+        let per_batch = batch_points(model.n_states, model.n_actions, segment.len());
+        // the segment's last planned point so far: events are located between it and the next
+        let mut previous: Option<Solution> = None;
+        for batch in segment.chunks(per_batch) {
+            checkpoint(progress)?;
+            let loci: Vec<Locus> = batch.iter().map(|p| model.locus_on(p.tau, p.seg)).collect();
+            let sols = w.solver.solve_many(&loci, warm.as_deref())?;
+            // the planned points in order, each preceded by the event brackets since the last one
+            let mut entries: Vec<(Solution, NodeKind, Option<usize>)> = Vec::new();
+            let mut last_planned: Option<usize> = None;
+            for (p, sol) in batch.iter().zip(sols) {
+                let before = match last_planned {
+                    Some(a) => Some(&entries[a].0),
+                    None => previous.as_ref(),
+                };
+                if let Some(a) = before {
+                    let events = w.between(a, &sol)?;
+                    entries.extend(events.into_iter().map(|(s, k)| (s, k, None)));
                 }
-                Some(n_coarse - 1)
-            } else {
-                None
-            };
-            if let Some(k) = p.knot {
-                if knot_q[k].is_empty() {
-                    knot_q[k] = sol.q.clone();
+                let coarse = if p.coarse {
+                    n_coarse += 1;
+                    if opts.include_q {
+                        coarse_q.push(sol.q.clone());
+                    }
+                    Some(n_coarse - 1)
+                } else {
+                    None
+                };
+                if let Some(k) = p.knot {
+                    if knot_q[k].is_empty() {
+                        knot_q[k] = sol.q.clone();
+                    }
                 }
+                entries.push((sol, NodeKind::Grid, coarse));
+                last_planned = Some(entries.len() - 1);
             }
-            entries.push((sol, NodeKind::Grid, coarse));
-            last_planned = Some(entries.len() - 1);
+            previous = last_planned.map(|a| entries[a].0.clone());
+            let refs: Vec<&Solution> = entries.iter().map(|e| &e.0).collect();
+            let derivs = w.solver.derivatives_many(&refs)?;
+            for ((sol, kind, coarse), d) in entries.iter().zip(&derivs) {
+                w.record(sol, d, *kind, *coarse);
+            }
+            let f = w.nodes.len().min(total) as f64 / total as f64;
+            progress.report(progress_span.0 + f * (progress_span.1 - progress_span.0));
         }
-        let refs: Vec<&Solution> = entries.iter().map(|e| &e.0).collect();
-        let derivs = w.solver.derivatives_many(&refs)?;
-        for ((sol, kind, coarse), d) in entries.iter().zip(&derivs) {
-            w.record(sol, d, *kind, *coarse);
-        }
-        warm = entries.last().map(|e| e.0.pi.clone());
-        let f = w.nodes.len().min(total) as f64 / total as f64;
-        progress.report(progress_span.0 + f * (progress_span.1 - progress_span.0));
+        // every batch of the next segment starts from the policy at this one's end
+        warm = previous.map(|s| s.pi);
     }
     if w.origin_q.is_none() {
         // the origins' Q* anchors the deviations of all nodes

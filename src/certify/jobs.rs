@@ -5,10 +5,14 @@
 //!   memory and CPU stay bounded whatever clients send;
 //! - a job moves `queued → running → done | failed`, never back; progress only grows;
 //! - at most `keep_finished` finished jobs are kept (the oldest finished one is dropped first);
-//! - `delete` of a queued job frees its slot at once; a running job cannot be interrupted (the
-//!   engine has no cancellation point), so it is forgotten at once (later `get`s say unknown)
-//!   while its worker finishes and discards the result. Until then it still counts as in
-//!   flight: it still holds a core.
+//! - `delete` of a queued job frees its slot at once; a running job is forgotten at once (later
+//!   `get`s say unknown) and asked to stop: the engine checks inside its loops and stops within
+//!   a fraction of a second (one factorisation and one batched product at most). Until then it
+//!   still counts as in flight: it still holds a core;
+//! - every job runs held to the pool's [`Limits`] (solves, work, memory); the API checks the
+//!   estimate before it submits, the engine enforces the solves while it runs;
+//! - [`JobQueue::shutdown`] (and dropping the pool) drops the queued jobs and stops the running
+//!   ones the same way, so a server stops within about a second whatever it was computing.
 //!
 //! `new` only allocates: threads start on the first `submit`, so building the pool at start-up
 //! cannot fail. Dropping the pool stops the workers after their current job. Nothing here knows
@@ -24,7 +28,7 @@ use serde::Serialize;
 use tokio::sync::oneshot;
 
 use super::report::ReportOptions;
-use super::{Certificate, CertifyError, PathInput, Progress};
+use super::{Certificate, CertifyError, Limits, PathInput, Progress};
 
 /// Finished jobs kept when nobody says otherwise (the config's default `keep_finished`).
 pub const DEFAULT_KEEP_FINISHED: usize = 256;
@@ -82,7 +86,8 @@ impl JobOutcome {
 /// Why a job failed, kept as data (the engine's error is not `Clone`).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct JobFailure {
-    /// `invalid_input`, `unsupported`, `numerical` or `internal` (the engine panicked).
+    /// `invalid_input`, `unsupported`, `over_limit`, `numerical`, `cancelled` or `internal`
+    /// (the engine panicked).
     pub code: &'static str,
     pub message: String,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -107,6 +112,11 @@ impl From<CertifyError> for JobFailure {
                 code: "numerical",
                 message,
                 field: None,
+            },
+            CertifyError::OverLimit { field, .. } => JobFailure {
+                code: "over_limit",
+                message,
+                field: Some(field),
             },
             CertifyError::Cancelled => JobFailure {
                 code: "cancelled",
@@ -142,6 +152,8 @@ pub enum JobError {
          retry when one has finished"
     )]
     QueueFull { capacity: usize, in_flight: usize },
+    #[error("the server is shutting down and takes no new certificate jobs")]
+    ShuttingDown,
     #[error("could not start a certificate worker thread: {message}")]
     WorkerSpawn { message: String },
 }
@@ -160,6 +172,8 @@ pub struct JobQueue {
     pub workers: usize,
     /// Jobs queued or running at most (at least 1).
     pub capacity: usize,
+    /// What every job is held to.
+    limits: Limits,
     shared: Arc<Shared>,
 }
 
@@ -276,6 +290,7 @@ impl JobQueue {
         JobQueue {
             workers: workers.max(1),
             capacity: capacity.max(1),
+            limits: Limits::UNLIMITED,
             shared: Arc::new(Shared {
                 state: Mutex::new(State::default()),
                 work: Condvar::new(),
@@ -283,6 +298,16 @@ impl JobQueue {
                 observer: OnceLock::new(),
             }),
         }
+    }
+
+    /// Hold every job submitted with [`JobQueue::submit`] to `limits` (default: unlimited).
+    pub fn with_limits(mut self, limits: Limits) -> Self {
+        self.limits = limits;
+        self
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.limits
     }
 
     /// Builder form of [`JobQueue::set_keep_finished`].
@@ -311,8 +336,9 @@ impl JobQueue {
     /// as a failure, not as a refusal).
     pub fn submit(&self, input: PathInput) -> Result<JobSnapshot, JobError> {
         let report = ReportOptions::from_input(&input);
+        let limits = self.limits;
         self.submit_task_with(
-            Box::new(move |progress| super::certify(&input, progress)),
+            Box::new(move |progress| super::certify_within(&input, progress, &limits)),
             report,
         )
     }
@@ -330,6 +356,9 @@ impl JobQueue {
     ) -> Result<JobSnapshot, JobError> {
         let (snapshot, in_flight) = {
             let mut state = self.lock();
+            if state.shutdown {
+                return Err(JobError::ShuttingDown);
+            }
             let in_flight = state.in_flight();
             if in_flight >= self.capacity {
                 drop(state);
@@ -456,22 +485,46 @@ impl JobQueue {
     }
 }
 
+impl JobQueue {
+    /// Stop: queued jobs are dropped (their waiters see the channel close), running ones are
+    /// asked to stop and end at the engine's next checkpoint; the workers exit once idle and
+    /// `submit` refuses from now on. Called when the server shuts down, and on drop.
+    pub fn shutdown(&self) {
+        let (dropped, running, in_flight) = {
+            let mut state = self.lock();
+            state.shutdown = true;
+            let queued = std::mem::take(&mut state.queue);
+            let dropped: Vec<Job> = queued
+                .iter()
+                .filter_map(|id| state.jobs.remove(id))
+                .collect();
+            let mut running = 0;
+            for job in state.jobs.values() {
+                if job.status == JobStatus::Running {
+                    job.progress.cancel();
+                    running += 1;
+                }
+            }
+            (dropped, running, state.in_flight())
+        };
+        self.shared.work.notify_all();
+        if !dropped.is_empty() || running > 0 {
+            tracing::info!(
+                dropped = dropped.len(),
+                running,
+                "certificate pool stopping: queued jobs dropped, running ones cancelled"
+            );
+        }
+        for _ in &dropped {
+            self.notify_outcome(JobOutcome::Cancelled, None);
+        }
+        self.notify_in_flight(in_flight);
+    }
+}
+
 impl Drop for JobQueue {
     fn drop(&mut self) {
-        let mut state = self.lock();
-        state.shutdown = true;
-        // Queued jobs will never run; dropping them closes their waiters' channels. Running
-        // ones are asked to stop.
-        for id in std::mem::take(&mut state.queue) {
-            state.jobs.remove(&id);
-        }
-        for job in state.jobs.values() {
-            if job.status == JobStatus::Running {
-                job.progress.cancel();
-            }
-        }
-        drop(state);
-        self.shared.work.notify_all();
+        self.shutdown();
     }
 }
 

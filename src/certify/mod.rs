@@ -5,6 +5,7 @@
 //! CONTRACT (skeleton): `input`, `output`, `error` types and the entry points below are fixed;
 //! the engine owner implements them and may add fields and modules, but renames none.
 
+pub mod budget;
 pub mod dual_norm;
 pub mod ellipsoid;
 pub mod engine;
@@ -21,6 +22,7 @@ pub mod solver;
 pub mod testing;
 pub mod tubes;
 
+pub use budget::{Estimate, Limits};
 pub use error::{CertifyError, Result};
 pub use input::{
     CertifyOptions, DirectionInput, Interpolation, KnotInput, Metric, PathInput, PathSpec,
@@ -37,8 +39,10 @@ pub trait Progress: Send + Sync {
     fn report(&self, fraction: f64);
 
     /// True once the caller no longer wants the certificate: the engine then stops at its next
-    /// checkpoint (every segment batch, bisection step and Φ window) with
-    /// [`CertifyError::Cancelled`].
+    /// checkpoint with [`CertifyError::Cancelled`]. Checkpoints: every batch of a segment, every
+    /// policy-iteration step, correction sweep and series term inside the solver, every
+    /// bisection step, Φ window and tube origin; none is further apart than one factorisation
+    /// and one batched product (at most `budget::BATCH_BYTES` of columns).
     fn cancelled(&self) -> bool {
         false
     }
@@ -62,11 +66,28 @@ impl Progress for NoProgress {
 /// Validate the input (naming the failing τ, state, action and field) and compute the whole
 /// certificate. CPU-bound: call from a blocking thread, never from the async runtime.
 pub fn certify(input: &PathInput, progress: &dyn Progress) -> Result<Certificate> {
-    engine::run(input, progress)
+    engine::run(input, progress, &Limits::UNLIMITED)
+}
+
+/// [`certify`] held to `limits`: refused before any solve when the estimate is over them
+/// ([`CertifyError::OverLimit`]), and stopped with the same error once the solves actually made
+/// pass `limits.max_solves` (kinks cost solves the estimate cannot foresee).
+pub fn certify_within(
+    input: &PathInput,
+    progress: &dyn Progress,
+    limits: &Limits,
+) -> Result<Certificate> {
+    engine::run(input, progress, limits)
 }
 
 /// Validate only (cheap): used by the API to answer 400/422 before queueing a job.
 pub fn validate(input: &PathInput) -> Result<()> {
+    engine::validate(input).map(|_| ())
+}
+
+/// Validate and estimate the job's size (points, solves, work, bytes) without solving anything:
+/// used by the API to refuse a job over the server's [`Limits`] before it is queued.
+pub fn assess(input: &PathInput) -> Result<Estimate> {
     engine::validate(input)
 }
 

@@ -42,8 +42,10 @@ use faer::sparse::linalg::solvers::{Lu as SpLu, SymbolicLu};
 use faer::sparse::{SparseColMat, Triplet};
 use faer::{Accum, Mat, MatMut};
 
+use super::budget::Limits;
 use super::error::{CertifyError, Result};
 use super::path::{Locus, Model, Row};
+use super::{checkpoint, Progress};
 
 /// Relative residual at which a linear solve is accepted.
 pub const SOLVE_TOL: f64 = 1e-13;
@@ -276,6 +278,10 @@ pub struct Solver<'m, 'a> {
     kappa: f64,
     symbolic: Option<(Vec<usize>, Vec<usize>, SymbolicLu<usize>)>,
     pub stats: SolveStats,
+    /// Asked at every policy-iteration step, correction sweep and series term whether to stop.
+    guard: Option<&'m dyn Progress>,
+    /// Solves allowed in all (`budget::Limits::max_solves`).
+    max_solves: u64,
 }
 
 fn inf_norm(x: &[f64]) -> f64 {
@@ -336,6 +342,24 @@ impl<'m, 'a> Solver<'m, 'a> {
             kappa: 0.0,
             symbolic: None,
             stats: SolveStats::default(),
+            guard: None,
+            max_solves: u64::MAX,
+        }
+    }
+
+    /// Stop with `Cancelled` as soon as `progress` asks (checked inside every loop of the
+    /// solver), and with `OverLimit` before the solves made would pass `max_solves`.
+    pub fn with_guard(mut self, progress: &'m dyn Progress, max_solves: u64) -> Self {
+        self.guard = Some(progress);
+        self.max_solves = max_solves;
+        self
+    }
+
+    /// `Err(Cancelled)` once the guard asks to stop.
+    fn check(&self) -> Result<()> {
+        match self.guard {
+            Some(progress) => checkpoint(progress),
+            None => Ok(()),
         }
     }
 
@@ -359,6 +383,11 @@ impl<'m, 'a> Solver<'m, 'a> {
         let m = self.model;
         let (S, A, g) = (m.n_states, m.n_actions, m.gamma);
         let n = loci.len();
+        Limits {
+            max_solves: self.max_solves,
+            ..Limits::UNLIMITED
+        }
+        .check_solves(self.stats.solves as u64 + n as u64)?;
         let rewards: Vec<Vec<f64>> = loci
             .iter()
             .map(|l| {
@@ -380,6 +409,7 @@ impl<'m, 'a> Solver<'m, 'a> {
         let mut active: Vec<usize> = (0..n).collect();
         let mut iters = 0;
         while !active.is_empty() {
+            self.check()?;
             iters += 1;
             if iters > MAX_PI_ITERS {
                 return Err(CertifyError::Numerical {
@@ -647,6 +677,7 @@ impl<'m, 'a> Solver<'m, 'a> {
         let mut norms = vec![inf_norm(&terms[0])];
         let mut scale = norms[0];
         while terms.len() < SERIES_TERMS {
+            self.check()?;
             let i = terms.len();
             let mut rhs = policy_difference(&self.policies[pk], &terms[i - 1]);
             for (s, x) in rhs.iter_mut().enumerate() {
@@ -714,6 +745,7 @@ impl<'m, 'a> Solver<'m, 'a> {
         let mut pending: Vec<usize> = (0..m).filter(|&j| bn[j] > 0.0).collect();
         let mut first_round = true;
         while !pending.is_empty() {
+            self.check()?;
             pending.sort_by(|&i, &j| loci[i].wt.w.total_cmp(&loci[j].wt.w));
             let radius = self.radius();
             let guess = if first_round { guess } else { &[] };
@@ -829,6 +861,7 @@ impl<'m, 'a> Solver<'m, 'a> {
         let mut prev = vec![f64::INFINITY; act.len()];
         let mut stalled = Vec::new();
         for sweep in 0..=MAX_SWEEPS {
+            self.check()?;
             let la: Vec<Locus> = act.iter().map(|&j| loci[j]).collect();
             let y = policy_apply(&self.policies[pk], &la, &xa);
             let mut r = Mat::<f64>::zeros(n, act.len());

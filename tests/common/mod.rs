@@ -6,7 +6,7 @@
 use std::net::SocketAddr;
 
 use htsched::config::Config;
-use htsched::startup::Application;
+use htsched::startup::{AppState, Application};
 use htsched::telemetry::{get_subscriber, init_subscriber};
 use tokio::sync::oneshot;
 
@@ -14,6 +14,9 @@ pub struct TestApp {
     pub addr: SocketAddr,
     pub base: String,
     pub client: reqwest::Client,
+    /// The running server's state, for tests that watch what HTTP cannot show (a worker
+    /// becoming free after the server stopped).
+    pub state: AppState,
     shutdown: Option<oneshot::Sender<()>>,
     server: Option<tokio::task::JoinHandle<std::io::Result<()>>>,
 }
@@ -60,6 +63,7 @@ pub async fn spawn_app_with(configure: impl FnOnce(&mut Config)) -> TestApp {
     config.server.bind = "127.0.0.1:0".into();
     let app = Application::build(config).await.expect("server binds");
     let addr = app.local_addr();
+    let state = app.state().clone();
     let (tx, rx) = oneshot::channel::<()>();
     let server = tokio::spawn(app.run_until(async {
         let _ = rx.await;
@@ -68,6 +72,7 @@ pub async fn spawn_app_with(configure: impl FnOnce(&mut Config)) -> TestApp {
         addr,
         base: format!("http://{addr}"),
         client: reqwest::Client::new(),
+        state,
         shutdown: Some(tx),
         server: Some(server),
     }
