@@ -15,6 +15,7 @@ pub struct Config {
     pub limits: LimitsConfig,
     pub metrics: MetricsConfig,
     pub certify: CertifyConfig,
+    pub auth: AuthConfig,
     pub log: LogConfig,
 }
 
@@ -110,6 +111,47 @@ impl Default for CertifyConfig {
     }
 }
 
+/// Bearer-token authentication and tenancy (off by default, for local use on loopback).
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuthConfig {
+    /// Every route but `/healthz`, `/readyz`, `/v1/openapi.json` (and `/metrics` unless
+    /// `metrics = "token"`) needs `Authorization: Bearer <token>` of a configured tenant.
+    pub enabled: bool,
+    /// Who may read `/metrics` while auth is enabled.
+    pub metrics: MetricsAccess,
+    /// The tenants and the SHA-256 of their tokens.
+    pub tenants: Vec<TenantConfig>,
+}
+
+/// `/metrics` under authentication.
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum MetricsAccess {
+    /// Anyone who reaches the port reads every series (protect the port instead).
+    #[default]
+    Open,
+    /// A tenant's token is needed; a tenant sees the service-wide series and its own sessions'
+    /// series only, unless it has `scrape_all`.
+    Token,
+}
+
+/// One tenant: a namespace of sessions and certificates, and the hash of its bearer token.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TenantConfig {
+    /// 1–64 characters of `[A-Za-z0-9._-]`.
+    pub name: String,
+    /// Lower- or upper-case hex of SHA-256 of the token (`printf %s "$TOKEN" | sha256sum`).
+    pub token_sha256: String,
+    /// May read every session's series on a token-protected `/metrics` (the scraper's tenant).
+    #[serde(default)]
+    pub scrape_all: bool,
+}
+
+/// Longest tenant name.
+pub const MAX_TENANT_NAME: usize = 64;
+
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct LogConfig {
@@ -170,15 +212,69 @@ impl Config {
                 ));
             }
         }
+        self.auth.validate()
+    }
+}
+
+impl AuthConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if self.enabled && self.tenants.is_empty() {
+            return Err(invalid(
+                "auth.tenants",
+                "auth is enabled but no tenant is configured, so every request would be refused",
+            ));
+        }
+        for (i, tenant) in self.tenants.iter().enumerate() {
+            let name = &tenant.name;
+            let ok = !name.is_empty()
+                && name.len() <= MAX_TENANT_NAME
+                && name
+                    .bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+            if !ok {
+                return Err(invalid(
+                    &format!("auth.tenants[{i}].name"),
+                    format!(
+                        "must be 1..={MAX_TENANT_NAME} characters of [A-Za-z0-9._-], got {name:?}"
+                    ),
+                ));
+            }
+            let hash = &tenant.token_sha256;
+            if hash.len() != 64 || !hash.bytes().all(|b| b.is_ascii_hexdigit()) {
+                return Err(invalid(
+                    &format!("auth.tenants[{i}].token_sha256"),
+                    format!(
+                        "must be the 64 hex digits of SHA-256 of the token, got {} characters",
+                        hash.len()
+                    ),
+                ));
+            }
+            for (j, earlier) in self.tenants[..i].iter().enumerate() {
+                if earlier.name == *name {
+                    return Err(invalid(
+                        &format!("auth.tenants[{i}].name"),
+                        format!("tenant {name:?} is configured twice (also auth.tenants[{j}])"),
+                    ));
+                }
+                if earlier.token_sha256.eq_ignore_ascii_case(hash) {
+                    return Err(invalid(
+                        &format!("auth.tenants[{i}].token_sha256"),
+                        format!("the same token as auth.tenants[{j}] ({:?}): a token must name one tenant", earlier.name),
+                    ));
+                }
+            }
+        }
         Ok(())
     }
+}
 
+impl Config {
     fn figment(file: Option<&Path>) -> Figment {
         let mut figment = Figment::from(Serialized::defaults(Config::default()));
         if let Some(path) = file {
             figment = figment.merge(Toml::file_exact(path));
         }
-        const SECTIONS: [&str; 5] = ["server", "limits", "metrics", "certify", "log"];
+        const SECTIONS: [&str; 6] = ["server", "limits", "metrics", "certify", "auth", "log"];
         // Keys reach `filter` and `map` in the case they were written (figment lowercases later).
         let env = Env::prefixed("HTSCHED_")
             .filter(|key| {
@@ -242,6 +338,58 @@ mod tests {
             assert!(err.to_string().contains("certify.max_solves"), "{err}");
             Ok(())
         });
+    }
+
+    const HASH_A: &str = "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08";
+    const HASH_B: &str = "60303ae22b998861bce3b28f33eec1be758a213c86c93c076dbe9f558c11c752";
+
+    #[test]
+    fn tenants_are_read_from_the_file_and_auth_is_switched_on_from_the_environment() {
+        figment::Jail::expect_with(|jail| {
+            jail.create_file(
+                "auth.toml",
+                &format!(
+                    "[auth]\nmetrics = \"token\"\n[[auth.tenants]]\nname = \"team-a\"\ntoken_sha256 = \"{HASH_A}\"\n\
+                     [[auth.tenants]]\nname = \"prometheus\"\ntoken_sha256 = \"{HASH_B}\"\nscrape_all = true\n"
+                ),
+            )?;
+            let config = Config::load(Some(Path::new("auth.toml"))).expect("config loads");
+            assert!(!config.auth.enabled, "off unless switched on");
+            jail.set_env("HTSCHED_AUTH__ENABLED", "true");
+            let config = Config::load(Some(Path::new("auth.toml"))).expect("config loads");
+            assert!(config.auth.enabled);
+            assert_eq!(config.auth.metrics, MetricsAccess::Token);
+            assert_eq!(config.auth.tenants.len(), 2);
+            assert!(config.auth.tenants[1].scrape_all && !config.auth.tenants[0].scrape_all);
+            Ok(())
+        });
+    }
+
+    #[test]
+    fn bad_auth_settings_are_refused_by_key() {
+        let tenant = |name: &str, hash: &str| TenantConfig {
+            name: name.into(),
+            token_sha256: hash.into(),
+            scrape_all: false,
+        };
+        let check = |enabled: bool, tenants: Vec<TenantConfig>| {
+            let mut config = Config::default();
+            config.auth.enabled = enabled;
+            config.auth.tenants = tenants;
+            config.validate().err().map(|e| e.to_string())
+        };
+        assert_eq!(check(false, vec![]), None);
+        assert!(check(true, vec![]).unwrap().contains("auth.tenants"));
+        assert_eq!(check(true, vec![tenant("team-a", HASH_A)]), None);
+        let err = check(true, vec![tenant("team a", HASH_A)]).unwrap();
+        assert!(err.contains("auth.tenants[0].name"), "{err}");
+        let err = check(true, vec![tenant("team-a", "abc")]).unwrap();
+        assert!(err.contains("auth.tenants[0].token_sha256"), "{err}");
+        let err = check(true, vec![tenant("a", HASH_A), tenant("a", HASH_B)]).unwrap();
+        assert!(err.contains("auth.tenants[1].name"), "{err}");
+        let upper = HASH_A.to_ascii_uppercase();
+        let err = check(true, vec![tenant("a", HASH_A), tenant("b", &upper)]).unwrap();
+        assert!(err.contains("auth.tenants[1].token_sha256"), "{err}");
     }
 
     #[test]

@@ -244,9 +244,27 @@ impl Metrics {
 
     /// The Prometheus text exposition of every family.
     pub fn encode(&self) -> String {
+        self.encode_sessions(|_| true)
+    }
+
+    /// [`Metrics::encode`] keeping only the per-session series whose `session` label passes
+    /// `keep` (a tenant's own sessions); service-wide series are always kept.
+    pub fn encode_sessions(&self, keep: impl Fn(&str) -> bool) -> String {
+        let mut families = self.registry.gather();
+        for family in &mut families {
+            family.mut_metric().retain(|metric| {
+                metric
+                    .get_label()
+                    .iter()
+                    .find(|label| label.name() == "session")
+                    .is_none_or(|label| keep(label.value()))
+            });
+        }
+        // the text encoder refuses a family without a series
+        families.retain(|family| !family.get_metric().is_empty());
         let mut buffer = Vec::new();
         TextEncoder::new()
-            .encode(&self.registry.gather(), &mut buffer)
+            .encode(&families, &mut buffer)
             .expect("text encoding of gathered metrics cannot fail");
         String::from_utf8(buffer).expect("the text format is UTF-8")
     }

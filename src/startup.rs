@@ -18,6 +18,7 @@ use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 
 use crate::api;
+use crate::api::auth::{authenticate, Authenticator};
 use crate::certify::jobs::JobQueue;
 use crate::certify::Limits;
 use crate::config::Config;
@@ -31,6 +32,8 @@ pub struct AppState {
     pub sessions: Arc<SessionStore>,
     pub metrics: Arc<Metrics>,
     pub certificates: Arc<JobQueue>,
+    /// The tenants and their token hashes (`[auth]`).
+    pub auth: Arc<Authenticator>,
     pub shutdown: Shutdown,
 }
 
@@ -71,6 +74,7 @@ impl AppState {
             metrics,
             sessions: Arc::new(sessions),
             certificates: Arc::new(certificates),
+            auth: Arc::new(Authenticator::new(&config.auth)),
             shutdown: Shutdown::default(),
             config: Arc::new(config),
         }
@@ -92,6 +96,8 @@ pub fn router(state: AppState) -> Router {
         .merge(api::sessions::router())
         .merge(api::certificates::router())
         .split_for_parts();
+    let mut openapi = openapi;
+    api::auth::document(&mut openapi);
     let openapi = Arc::new(openapi);
     let body_limit = state.config.limits.max_body_bytes;
     routes
@@ -105,6 +111,11 @@ pub fn router(state: AppState) -> Router {
         .fallback(|uri: axum::http::Uri| async move {
             api::ApiError::not_found(format!("no route for `{}`", uri.path()))
         })
+        // Inside the metrics layer, so 401s are counted under their route like any answer.
+        .layer(middleware::from_fn_with_state(
+            state.auth.clone(),
+            authenticate,
+        ))
         .layer(middleware::from_fn_with_state(
             state.metrics.clone(),
             track_http,
@@ -207,7 +218,12 @@ impl Application {
         self,
         signal: impl Future<Output = ()> + Send + 'static,
     ) -> std::io::Result<()> {
-        tracing::info!(addr = %self.local_addr(), "htsched listening");
+        let addr = self.local_addr();
+        tracing::info!(%addr, "htsched listening");
+        match auth_notice(&self.state.config, addr) {
+            AuthNotice::Warn(message) => tracing::warn!(%addr, "{message}"),
+            AuthNotice::Info(message) => tracing::info!(%addr, "{message}"),
+        }
         let shutdown = self.state.shutdown.clone();
         let certificates = self.state.certificates.clone();
         axum::serve(self.listener, self.router)
@@ -219,6 +235,36 @@ impl Application {
                 certificates.shutdown();
             })
             .await
+    }
+}
+
+/// What the startup log says about authentication.
+#[derive(Debug, PartialEq)]
+pub enum AuthNotice {
+    Info(String),
+    Warn(String),
+}
+
+/// A warning when auth is off on an address other than loopback: anyone who reaches the port
+/// can then read, change and delete every session and certificate.
+pub fn auth_notice(config: &Config, addr: SocketAddr) -> AuthNotice {
+    let auth = &config.auth;
+    if auth.enabled {
+        AuthNotice::Info(format!(
+            "authentication on: {} tenant(s); /metrics is {}",
+            auth.tenants.len(),
+            match auth.metrics {
+                crate::config::MetricsAccess::Open => "open",
+                crate::config::MetricsAccess::Token => "token-protected",
+            }
+        ))
+    } else if addr.ip().is_loopback() {
+        AuthNotice::Info("authentication off (listening on loopback only)".into())
+    } else {
+        AuthNotice::Warn(
+            "authentication is OFF on a non-loopback address: anyone who reaches this port can              list, read, change and delete every session and certificate; set [auth] enabled =              true with tenants (README, \"Authentication\"), or bind to 127.0.0.1"
+                .into(),
+        )
     }
 }
 
@@ -242,4 +288,36 @@ async fn shutdown_signal() {
         () = terminate => {},
     }
     tracing::info!("shutdown signal received; draining in-flight requests");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_startup_log_warns_when_auth_is_off_on_a_non_loopback_address() {
+        let mut config = Config::default();
+        let addr = |s: &str| s.parse::<SocketAddr>().unwrap();
+        assert!(matches!(
+            auth_notice(&config, addr("0.0.0.0:8080")),
+            AuthNotice::Warn(m) if m.contains("OFF")
+        ));
+        assert!(matches!(
+            auth_notice(&config, addr("[::]:8080")),
+            AuthNotice::Warn(_)
+        ));
+        assert!(matches!(
+            auth_notice(&config, addr("127.0.0.1:8080")),
+            AuthNotice::Info(_)
+        ));
+        assert!(matches!(
+            auth_notice(&config, addr("[::1]:8080")),
+            AuthNotice::Info(_)
+        ));
+        config.auth.enabled = true;
+        assert!(matches!(
+            auth_notice(&config, addr("0.0.0.0:8080")),
+            AuthNotice::Info(m) if m.contains("authentication on")
+        ));
+    }
 }

@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::{router::OpenApiRouter, routes};
 
+use crate::api::auth::Tenant;
 use crate::api::{ApiError, Json};
 use crate::certify::jobs::{
     JobError, JobFailure, JobObserver, JobOutcome, JobQueue, JobSnapshot, JobStatus,
@@ -409,6 +410,7 @@ fn accepted(job: &JobSnapshot, note: Option<String>) -> Response {
 )]
 pub async fn submit_certificate(
     State(state): State<AppState>,
+    tenant: Tenant,
     query: Result<Query<SubmitQuery>, QueryRejection>,
     headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
@@ -424,7 +426,7 @@ pub async fn submit_certificate(
     let queue = pool(&state);
     queue.limits().check(&estimate)?;
     let cost = estimate.cost;
-    let job = queue.submit(input).map_err(job_error)?;
+    let job = queue.submit_as(tenant.name(), input).map_err(job_error)?;
     if !query.wait {
         return Ok(accepted(&job, None));
     }
@@ -434,7 +436,7 @@ pub async fn submit_certificate(
         );
         return Ok(accepted(&job, Some(note)));
     }
-    let Some(done) = queue.subscribe(&job.id) else {
+    let Some(done) = queue.subscribe_as(tenant.name(), &job.id) else {
         return Err(not_found(&job.id));
     };
     match tokio::time::timeout(WAIT_TIME_LIMIT, done).await {
@@ -503,9 +505,12 @@ fn failed_job(id: &str, error: Option<JobFailure>) -> ApiError {
 )]
 pub async fn get_certificate(
     State(state): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let job = pool(&state).get(&id).ok_or_else(|| not_found(&id))?;
+    let job = pool(&state)
+        .get_as(tenant.name(), &id)
+        .ok_or_else(|| not_found(&id))?;
     if job.result.is_some() {
         json_off_runtime(StatusCode::OK, JobView::from(job)).await
     } else {
@@ -526,9 +531,10 @@ pub async fn get_certificate(
 )]
 pub async fn delete_certificate(
     State(state): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    if pool(&state).delete(&id) {
+    if pool(&state).delete_as(tenant.name(), &id) {
         Ok(StatusCode::NO_CONTENT)
     } else {
         Err(not_found(&id))
@@ -549,9 +555,12 @@ pub async fn delete_certificate(
 )]
 pub async fn certificate_report(
     State(state): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let job = pool(&state).get(&id).ok_or_else(|| not_found(&id))?;
+    let job = pool(&state)
+        .get_as(tenant.name(), &id)
+        .ok_or_else(|| not_found(&id))?;
     let certificate = match (job.status, job.result) {
         (JobStatus::Done, Some(certificate)) => certificate,
         (JobStatus::Failed, _) => {

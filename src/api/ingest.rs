@@ -20,6 +20,7 @@ use futures::StreamExt;
 use serde::Serialize;
 use serde_json::Value;
 
+use crate::api::auth::Sessions;
 use crate::api::sessions::{body_kind, from_value, parse_json, read_body, BodyKind};
 use crate::api::{ApiError, Json};
 use crate::online::{
@@ -52,10 +53,11 @@ const BLOCKING_THRESHOLD_BYTES: usize = 16 * 1024;
     ))]
 pub async fn post_transitions(
     State(state): State<AppState>,
+    sessions: Sessions,
     Path(id): Path<String>,
     request: Request,
 ) -> Result<Response, ApiError> {
-    let handle = state.sessions.get(&id)?;
+    let handle = sessions.get(&id)?;
     match body_kind(&request, true)? {
         BodyKind::Json => {
             let bytes = read_body(request).await?;
@@ -70,10 +72,10 @@ pub async fn post_transitions(
                 let batch: TransitionBatch = parse_json(&bytes)?;
                 handle.ingest(batch)?
             };
-            record(&state, &id, &outcome);
+            record(&state, &sessions, &id, &outcome);
             Ok(Json(outcome).into_response())
         }
-        BodyKind::Ndjson => Ok(ingest_ndjson(state, handle, request.into_body()).await),
+        BodyKind::Ndjson => Ok(ingest_ndjson(state, sessions, handle, request.into_body()).await),
     }
 }
 
@@ -87,9 +89,10 @@ async fn run_blocking<T: Send + 'static>(
         .map_err(ApiError::internal)?
 }
 
-fn record(state: &AppState, id: &str, outcome: &IngestOutcome) {
+fn record(state: &AppState, sessions: &Sessions, id: &str, outcome: &IngestOutcome) {
+    let series = sessions.series(id);
     state.metrics.record_ingest(
-        id,
+        &series,
         outcome.accepted,
         outcome.updates,
         outcome.holds,
@@ -97,8 +100,8 @@ fn record(state: &AppState, id: &str, outcome: &IngestOutcome) {
         &outcome.schedule,
     );
     // A DELETE that raced this request must not leave series behind.
-    if state.sessions.get(id).is_err() {
-        state.metrics.remove_session(id);
+    if sessions.get(id).is_err() {
+        state.metrics.remove_session(&series);
     }
 }
 
@@ -145,7 +148,12 @@ struct NdjsonProgress {
 }
 
 /// Read `body` incrementally, apply each line as it completes, stop at the first bad one.
-async fn ingest_ndjson(state: AppState, handle: Arc<SessionHandle>, body: Body) -> Response {
+async fn ingest_ndjson(
+    state: AppState,
+    sessions: Sessions,
+    handle: Arc<SessionHandle>,
+    body: Body,
+) -> Response {
     let limit = state.config.limits.max_body_bytes;
     let mut stream = body.into_data_stream();
     let mut buffer: Vec<u8> = Vec::new();
@@ -210,7 +218,7 @@ async fn ingest_ndjson(state: AppState, handle: Arc<SessionHandle>, body: Body) 
             if line.len() > limit {
                 return fail(line_too_long(limit), line_no, &progress);
             }
-            if let Err(error) = apply_line(&state, &handle, line, &mut progress).await {
+            if let Err(error) = apply_line(&state, &sessions, &handle, line, &mut progress).await {
                 return fail(error, line_no, &progress);
             }
             start = end + 1;
@@ -223,7 +231,7 @@ async fn ingest_ndjson(state: AppState, handle: Arc<SessionHandle>, body: Body) 
     }
     if !buffer.is_empty() {
         line_no += 1;
-        if let Err(error) = apply_line(&state, &handle, &buffer, &mut progress).await {
+        if let Err(error) = apply_line(&state, &sessions, &handle, &buffer, &mut progress).await {
             return fail(error, line_no, &progress);
         }
     }
@@ -254,6 +262,7 @@ fn line_too_long(limit: usize) -> ApiError {
 /// Parse one NDJSON line (a batch, or one transition) and apply it. Blank lines are skipped.
 async fn apply_line(
     state: &AppState,
+    sessions: &Sessions,
     handle: &Arc<SessionHandle>,
     line: &[u8],
     progress: &mut NdjsonProgress,
@@ -269,7 +278,7 @@ async fn apply_line(
     } else {
         handle.ingest(line_batch(line)?)?
     };
-    record(state, handle.id(), &outcome);
+    record(state, sessions, handle.id(), &outcome);
     progress.accepted += outcome.accepted;
     progress.ticks += outcome.ticks;
     progress.updates += outcome.updates;
@@ -322,10 +331,11 @@ pub(crate) fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
     ))]
 pub async fn post_q_snapshot(
     State(state): State<AppState>,
+    sessions: Sessions,
     Path(id): Path<String>,
     request: Request,
 ) -> Result<Json<SnapshotOutcome>, ApiError> {
-    let handle = state.sessions.get(&id)?;
+    let handle = sessions.get(&id)?;
     body_kind(&request, false)?;
     let bytes = read_body(request).await?;
     let snapshot: QSnapshot = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
@@ -334,9 +344,10 @@ pub async fn post_q_snapshot(
         parse_json(&bytes)?
     };
     let outcome = handle.q_snapshot(snapshot)?;
-    state.metrics.record_schedule(&id, &outcome.schedule);
-    if state.sessions.get(&id).is_err() {
-        state.metrics.remove_session(&id);
+    let series = sessions.series(&id);
+    state.metrics.record_schedule(&series, &outcome.schedule);
+    if sessions.get(&id).is_err() {
+        state.metrics.remove_session(&series);
     }
     Ok(Json(outcome))
 }

@@ -2,6 +2,7 @@
 //! Every error leaves through [`error::ApiError`], so the body is always
 //! `{"error": {"code", "message", "field"?}}`.
 
+pub mod auth;
 pub mod certificates;
 pub mod error;
 pub mod extract;

@@ -7,7 +7,9 @@ use serde::Serialize;
 use utoipa::ToSchema;
 use utoipa_axum::{router::OpenApiRouter, routes};
 
+use crate::api::auth::Tenant;
 use crate::api::Json;
+use crate::config::MetricsAccess;
 use crate::startup::AppState;
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -47,13 +49,22 @@ pub async fn readyz(State(state): State<AppState>) -> Json<Ready> {
     })
 }
 
-/// Prometheus text exposition format.
+/// Prometheus text exposition format. With `auth.metrics = "token"` a tenant's token is needed
+/// and the per-session series are the tenant's own (all of them for a `scrape_all` tenant).
 #[utoipa::path(get, path = "/metrics", tag = "ops",
-    responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
-pub async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
+    responses(
+        (status = 200, description = "Prometheus text format", content_type = "text/plain"),
+        (status = 401, description = "`auth.metrics = \"token\"` and no valid bearer token"),
+    ))]
+pub async fn metrics(State(state): State<AppState>, tenant: Tenant) -> impl IntoResponse {
     state.metrics.sessions.set(state.sessions.len() as i64);
-    (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
-        state.metrics.encode(),
-    )
+    let auth = &state.config.auth;
+    let text = if auth.enabled && auth.metrics == MetricsAccess::Token {
+        state
+            .metrics
+            .encode_sessions(|session| tenant.owns_series(session))
+    } else {
+        state.metrics.encode()
+    };
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text)
 }

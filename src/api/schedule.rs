@@ -17,6 +17,7 @@ use futures::{Stream, StreamExt};
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
+use crate::api::auth::Sessions;
 use crate::api::{ApiError, Json};
 use crate::online::{HistoryEntry, Schedule};
 use crate::startup::AppState;
@@ -50,11 +51,12 @@ fn query_error(rejection: QueryRejection) -> ApiError {
     ))]
 pub async fn get_schedule(
     State(state): State<AppState>,
+    sessions: Sessions,
     Path(id): Path<String>,
     query: Result<Query<ScheduleQuery>, QueryRejection>,
 ) -> Result<Json<Schedule>, ApiError> {
     let Query(query) = query.map_err(query_error)?;
-    let handle = state.sessions.get(&id)?;
+    let handle = sessions.get(&id)?;
     let Some(after) = query.after_version else {
         return Ok(Json(handle.schedule()));
     };
@@ -79,16 +81,14 @@ pub async fn get_schedule(
             () = tokio::time::sleep_until(deadline) => break,
             () = state.shutdown.wait() => break,
             () = check => {
-                if state.sessions.get(&id).is_err() {
+                if sessions.get(&id).is_err() {
                     return Err(gone(&id));
                 }
             }
         }
     }
     // Answer from the session itself so `step` is current, not the value last broadcast.
-    Ok(Json(
-        state.sessions.get(&id).map_err(|_| gone(&id))?.schedule(),
-    ))
+    Ok(Json(sessions.get(&id).map_err(|_| gone(&id))?.schedule()))
 }
 
 fn gone(id: &str) -> ApiError {
@@ -109,14 +109,14 @@ fn gone(id: &str) -> ApiError {
     ))]
 pub async fn schedule_stream(
     State(state): State<AppState>,
+    sessions: Sessions,
     Path(id): Path<String>,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
-    let handle = state.sessions.get(&id)?;
+    let handle = sessions.get(&id)?;
     let mut receiver = handle.subscribe();
     receiver.borrow_and_update();
     let first = handle.schedule();
     drop(handle);
-    let sessions = state.sessions.clone();
     struct Cursor {
         receiver: tokio::sync::watch::Receiver<Schedule>,
         first: Option<Schedule>,
@@ -192,12 +192,12 @@ pub struct HistoryResponse {
         (status = 404, description = "unknown session"),
     ))]
 pub async fn get_history(
-    State(state): State<AppState>,
+    sessions: Sessions,
     Path(id): Path<String>,
     query: Result<Query<HistoryQuery>, QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(query) = query.map_err(query_error)?;
-    let handle = state.sessions.get(&id)?;
+    let handle = sessions.get(&id)?;
     match query.format.as_deref().unwrap_or("json") {
         "json" => Ok(Json(HistoryResponse {
             id,

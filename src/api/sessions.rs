@@ -15,6 +15,7 @@ use serde_json::error::Category;
 use utoipa::ToSchema;
 use utoipa_axum::{router::OpenApiRouter, routes};
 
+use crate::api::auth::Sessions;
 use crate::api::{ApiError, Json};
 use crate::online::{CreateSession, OnlineError, SessionConfig, SessionSummary};
 use crate::startup::AppState;
@@ -184,6 +185,7 @@ pub struct CreatedSession {
     ))]
 pub async fn create_session(
     State(state): State<AppState>,
+    sessions: Sessions,
     request: Request,
 ) -> Result<Response, ApiError> {
     body_kind(&request, false)?;
@@ -201,10 +203,12 @@ pub async fn create_session(
         })?
     };
     let input = create.config.clone();
-    let handle = state.sessions.create(create).map_err(create_error)?;
+    let handle = sessions.create(create).map_err(create_error)?;
     let detail = handle.detail();
     let derived_bounds = detail.config.derived_bounds(&input);
-    state.metrics.record_schedule(&detail.id, &detail.schedule);
+    state
+        .metrics
+        .record_schedule(&sessions.series(&detail.id), &detail.schedule);
     let location = format!("/v1/sessions/{}", detail.id);
     let body = CreatedSession {
         id: detail.id,
@@ -229,8 +233,8 @@ pub struct SessionList {
 /// List sessions: id, step, regime, version and last activity of each.
 #[utoipa::path(get, path = "/v1/sessions", tag = "sessions",
     responses((status = 200, description = "`{sessions: [{id, step, regime, version, last_activity_ms}]}`", body = SessionList)))]
-pub async fn list_sessions(State(state): State<AppState>) -> Json<SessionList> {
-    let mut sessions = state.sessions.list();
+pub async fn list_sessions(sessions: Sessions) -> Json<SessionList> {
+    let mut sessions = sessions.list();
     sessions.sort_by(|a, b| a.id.cmp(&b.id));
     Json(SessionList { sessions })
 }
@@ -242,11 +246,8 @@ pub async fn list_sessions(State(state): State<AppState>) -> Json<SessionList> {
         (status = 200, description = "session detail", body = crate::online::SessionDetail),
         (status = 404, description = "unknown session"),
     ))]
-pub async fn get_session(
-    State(state): State<AppState>,
-    Path(id): Path<String>,
-) -> Result<Response, ApiError> {
-    let handle = state.sessions.get(&id)?;
+pub async fn get_session(sessions: Sessions, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let handle = sessions.get(&id)?;
     Ok(Json(handle.detail()).into_response())
 }
 
@@ -259,9 +260,10 @@ pub async fn get_session(
     ))]
 pub async fn delete_session(
     State(state): State<AppState>,
+    sessions: Sessions,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    state.sessions.delete(&id)?;
-    state.metrics.remove_session(&id);
+    sessions.delete(&id)?;
+    state.metrics.remove_session(&sessions.series(&id));
     Ok(StatusCode::NO_CONTENT)
 }

@@ -11,6 +11,8 @@
 //!   still counts as in flight: it still holds a core;
 //! - every job runs held to the pool's [`Limits`] (solves, work, memory); the API checks the
 //!   estimate before it submits, the engine enforces the solves while it runs;
+//! - every job has an owner (a tenant's name, `""` without tenancy): the `*_as` methods see only
+//!   the owner's jobs, so another owner's id is as unknown as one never submitted;
 //! - [`JobQueue::shutdown`] (and dropping the pool) drops the queued jobs and stops the running
 //!   ones the same way, so a server stops within about a second whatever it was computing.
 //!
@@ -204,6 +206,7 @@ impl State {
 }
 
 struct Job {
+    owner: String,
     status: JobStatus,
     progress: Arc<AtomicProgress>,
     submitted_ms: u64,
@@ -335,9 +338,15 @@ impl JobQueue {
     /// Queue the certificate of `input` (validate it first: the job reports the engine's error
     /// as a failure, not as a refusal).
     pub fn submit(&self, input: PathInput) -> Result<JobSnapshot, JobError> {
+        self.submit_as("", input)
+    }
+
+    /// [`JobQueue::submit`] for `owner`.
+    pub fn submit_as(&self, owner: &str, input: PathInput) -> Result<JobSnapshot, JobError> {
         let report = ReportOptions::from_input(&input);
         let limits = self.limits;
-        self.submit_task_with(
+        self.submit_owned(
+            owner,
             Box::new(move |progress| super::certify_within(&input, progress, &limits)),
             report,
         )
@@ -351,6 +360,15 @@ impl JobQueue {
     /// Queue a task with the report options to keep beside its result.
     pub fn submit_task_with(
         &self,
+        task: Task,
+        report: ReportOptions,
+    ) -> Result<JobSnapshot, JobError> {
+        self.submit_owned("", task, report)
+    }
+
+    fn submit_owned(
+        &self,
+        owner: &str,
         task: Task,
         report: ReportOptions,
     ) -> Result<JobSnapshot, JobError> {
@@ -371,6 +389,7 @@ impl JobQueue {
             self.start_workers(&mut state)?;
             let id = uuid::Uuid::new_v4().to_string();
             let job = Job {
+                owner: owner.to_owned(),
                 status: JobStatus::Queued,
                 progress: Arc::new(AtomicProgress::new()),
                 submitted_ms: now_ms(),
@@ -400,12 +419,39 @@ impl JobQueue {
         state.jobs.get(id).map(|job| job.snapshot(id))
     }
 
+    /// [`JobQueue::get`] of `owner`'s job only.
+    pub fn get_as(&self, owner: &str, id: &str) -> Option<JobSnapshot> {
+        let state = self.lock();
+        state
+            .jobs
+            .get(id)
+            .filter(|job| job.owner == owner)
+            .map(|job| job.snapshot(id))
+    }
+
+    /// [`JobQueue::delete`] of `owner`'s job only (false for another owner's).
+    pub fn delete_as(&self, owner: &str, id: &str) -> bool {
+        self.delete_if(id, |job| job.owner == owner)
+    }
+
+    /// [`JobQueue::subscribe`] to `owner`'s job only.
+    pub fn subscribe_as(&self, owner: &str, id: &str) -> Option<oneshot::Receiver<JobSnapshot>> {
+        self.subscribe_if(id, |job| job.owner == owner)
+    }
+
     /// Forget a job. A queued one never runs; a running one is asked to stop, and its worker
     /// frees at the engine's next checkpoint (a fraction of a second on the benchmark paths).
     /// Returns false if the job was unknown.
     pub fn delete(&self, id: &str) -> bool {
+        self.delete_if(id, |_| true)
+    }
+
+    fn delete_if(&self, id: &str, allowed: impl FnOnce(&Job) -> bool) -> bool {
         let (removed, in_flight) = {
             let mut state = self.lock();
+            if !state.jobs.get(id).is_some_and(allowed) {
+                return false;
+            }
             let Some(job) = state.jobs.remove(id) else {
                 return false;
             };
@@ -429,8 +475,16 @@ impl JobQueue {
     /// A channel that yields the job's snapshot once it is finished (at once if it already
     /// is). `None` if the job is unknown. Works from async code without blocking a thread.
     pub fn subscribe(&self, id: &str) -> Option<oneshot::Receiver<JobSnapshot>> {
+        self.subscribe_if(id, |_| true)
+    }
+
+    fn subscribe_if(
+        &self,
+        id: &str,
+        allowed: impl FnOnce(&Job) -> bool,
+    ) -> Option<oneshot::Receiver<JobSnapshot>> {
         let mut state = self.lock();
-        let job = state.jobs.get_mut(id)?;
+        let job = state.jobs.get_mut(id).filter(|job| allowed(job))?;
         let (tx, rx) = oneshot::channel();
         if job.status.is_finished() {
             let _ = tx.send(job.snapshot(id));
@@ -883,6 +937,26 @@ mod tests {
         }
         let whole = crate::certify::certify(&path, &crate::certify::NoProgress);
         assert!(whole.is_ok());
+    }
+
+    #[test]
+    fn an_owner_sees_and_deletes_only_its_own_jobs() {
+        let queue = JobQueue::new(1, 4);
+        let input = crate::certify::ring_example(crate::certify::RingRegime::Kink, 4, 3).unwrap();
+        let job = queue.submit_as("team-a", input).unwrap();
+        assert!(queue.get_as("team-a", &job.id).is_some());
+        assert!(queue.get_as("team-b", &job.id).is_none());
+        assert!(queue.get_as("", &job.id).is_none());
+        assert!(queue.subscribe_as("team-b", &job.id).is_none());
+        assert!(!queue.delete_as("team-b", &job.id));
+        let done = queue
+            .subscribe_as("team-a", &job.id)
+            .unwrap()
+            .blocking_recv()
+            .unwrap();
+        assert_eq!(done.status, JobStatus::Done);
+        assert!(queue.delete_as("team-a", &job.id));
+        assert!(queue.get(&job.id).is_none());
     }
 
     #[test]

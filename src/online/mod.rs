@@ -27,4 +27,4 @@ pub use session::{
     IngestOutcome, QSnapshot, Session, SessionDetail, SessionSummary, SnapshotOutcome,
     TransitionBatch,
 };
-pub use store::{CreateSession, SessionHandle, SessionStore, StoreLimits};
+pub use store::{CreateSession, Namespace, SessionHandle, SessionStore, StoreLimits};

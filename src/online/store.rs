@@ -2,6 +2,11 @@
 //! never blocks another; a `watch` channel per session carries schedule changes to long-polls and
 //! Server-Sent Events.
 //!
+//! Namespaces: every session belongs to one tenant, and ids are unique only within it. Every
+//! lookup names the tenant, so one tenant's ids cannot reach, list or collide with another's; a
+//! [`Namespace`] is the store seen by one tenant. The tenant `""` is the single namespace of a
+//! server without authentication. The session cap counts every tenant's sessions.
+//!
 //! Locking: the store's map lock is held only to look up, insert or remove an `Arc`; all work on
 //! a session happens under that session's own `std::sync::Mutex` (ticks are short, CPU-bound and
 //! never await). A poisoned session mutex (a panic mid-ingest) is recovered rather than
@@ -43,10 +48,13 @@ pub struct CreateSession {
 /// paths and metric labels.
 pub const MAX_ID_LEN: usize = 128;
 
+/// Sessions by tenant, then by id.
+type Tenants = HashMap<String, HashMap<String, Arc<SessionHandle>>>;
+
 pub struct SessionStore {
     limits: StoreLimits,
     history_len: usize,
-    sessions: RwLock<HashMap<String, Arc<SessionHandle>>>,
+    sessions: RwLock<Tenants>,
 }
 
 fn check_id(id: &str) -> Result<()> {
@@ -84,17 +92,25 @@ impl SessionStore {
         &self.limits
     }
 
-    fn map_read(&self) -> std::sync::RwLockReadGuard<'_, HashMap<String, Arc<SessionHandle>>> {
+    fn map_read(&self) -> std::sync::RwLockReadGuard<'_, Tenants> {
         self.sessions.read().unwrap_or_else(|e| e.into_inner())
     }
 
-    fn map_write(&self) -> std::sync::RwLockWriteGuard<'_, HashMap<String, Arc<SessionHandle>>> {
+    fn map_write(&self) -> std::sync::RwLockWriteGuard<'_, Tenants> {
         self.sessions.write().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Create a session (a fresh id when none is given). Refuses an existing id, a bad config,
-    /// or a server cap.
-    pub fn create(&self, request: CreateSession) -> Result<Arc<SessionHandle>> {
+    /// The store as `tenant` sees it.
+    pub fn namespace(self: &Arc<Self>, tenant: &str) -> Namespace {
+        Namespace {
+            store: Arc::clone(self),
+            tenant: Arc::from(tenant),
+        }
+    }
+
+    /// Create a session of `tenant` (a fresh id when none is given). Refuses an id the tenant
+    /// already has, a bad config, or a server cap.
+    pub fn create(&self, tenant: &str, request: CreateSession) -> Result<Arc<SessionHandle>> {
         let config = SessionConfig::resolve(&request.config)?;
         let estimate =
             config.memory_estimate_bytes() + self.history_len as u64 * HISTORY_ENTRY_BYTES;
@@ -116,50 +132,96 @@ impl SessionStore {
             None => uuid::Uuid::new_v4().to_string(),
         };
         let mut map = self.map_write();
-        if map.contains_key(&id) {
+        if map.get(tenant).is_some_and(|own| own.contains_key(&id)) {
             return Err(OnlineError::SessionExists { id });
         }
-        if map.len() >= self.limits.max_sessions {
+        let live: usize = map.values().map(HashMap::len).sum();
+        if live >= self.limits.max_sessions {
             return Err(OnlineError::LimitExceeded {
                 limit: "max_sessions".into(),
-                message: format!("{} sessions are live already", map.len()),
+                message: format!("{live} sessions are live already"),
             });
         }
         let mut session = Session::new(id.clone(), request.labels, config);
         session.set_history_len(self.history_len);
         let handle = Arc::new(SessionHandle::new(session));
-        map.insert(id, handle.clone());
+        map.entry(tenant.to_owned())
+            .or_default()
+            .insert(id, handle.clone());
         Ok(handle)
     }
 
-    pub fn get(&self, id: &str) -> Result<Arc<SessionHandle>> {
+    /// `tenant`'s session `id`; another tenant's session of the same id is not found.
+    pub fn get(&self, tenant: &str, id: &str) -> Result<Arc<SessionHandle>> {
         self.map_read()
-            .get(id)
+            .get(tenant)
+            .and_then(|own| own.get(id))
             .cloned()
             .ok_or_else(|| OnlineError::SessionNotFound { id: id.to_string() })
     }
 
-    /// Every session's summary, sorted by id.
-    pub fn list(&self) -> Vec<SessionSummary> {
-        let handles: Vec<Arc<SessionHandle>> = self.map_read().values().cloned().collect();
+    /// Every session of `tenant`, summarised, sorted by id.
+    pub fn list(&self, tenant: &str) -> Vec<SessionSummary> {
+        let handles: Vec<Arc<SessionHandle>> = self
+            .map_read()
+            .get(tenant)
+            .map(|own| own.values().cloned().collect())
+            .unwrap_or_default();
         let mut out: Vec<SessionSummary> = handles.iter().map(|h| h.summary()).collect();
         out.sort_by(|a, b| a.id.cmp(&b.id));
         out
     }
 
-    pub fn delete(&self, id: &str) -> Result<()> {
-        self.map_write()
-            .remove(id)
-            .map(|_| ())
-            .ok_or_else(|| OnlineError::SessionNotFound { id: id.to_string() })
+    pub fn delete(&self, tenant: &str, id: &str) -> Result<()> {
+        let mut map = self.map_write();
+        let own = map
+            .get_mut(tenant)
+            .ok_or_else(|| OnlineError::SessionNotFound { id: id.to_string() })?;
+        own.remove(id)
+            .ok_or_else(|| OnlineError::SessionNotFound { id: id.to_string() })?;
+        if own.is_empty() {
+            map.remove(tenant);
+        }
+        Ok(())
     }
 
+    /// Live sessions over every tenant.
     pub fn len(&self) -> usize {
-        self.map_read().len()
+        self.map_read().values().map(HashMap::len).sum()
     }
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+}
+
+/// The store as one tenant sees it: every call stays inside the tenant's namespace. Cheap to
+/// clone.
+#[derive(Clone)]
+pub struct Namespace {
+    store: Arc<SessionStore>,
+    tenant: Arc<str>,
+}
+
+impl Namespace {
+    pub fn tenant(&self) -> &str {
+        &self.tenant
+    }
+
+    pub fn create(&self, request: CreateSession) -> Result<Arc<SessionHandle>> {
+        self.store.create(&self.tenant, request)
+    }
+
+    pub fn get(&self, id: &str) -> Result<Arc<SessionHandle>> {
+        self.store.get(&self.tenant, id)
+    }
+
+    pub fn list(&self) -> Vec<SessionSummary> {
+        self.store.list(&self.tenant)
+    }
+
+    pub fn delete(&self, id: &str) -> Result<()> {
+        self.store.delete(&self.tenant, id)
     }
 }
 
@@ -233,15 +295,15 @@ mod tests {
     use super::*;
     use serde_json::json;
 
-    fn store(max_sessions: usize) -> SessionStore {
-        SessionStore::new(StoreLimits {
+    fn store(max_sessions: usize) -> Arc<SessionStore> {
+        Arc::new(SessionStore::new(StoreLimits {
             max_sessions,
             max_session_bytes: 64 * 1024 * 1024,
-        })
+        }))
     }
 
     fn create(store: &SessionStore, body: serde_json::Value) -> Result<Arc<SessionHandle>> {
-        store.create(serde_json::from_value(body).expect("create body"))
+        store.create("", serde_json::from_value(body).expect("create body"))
     }
 
     fn batch(n: usize) -> TransitionBatch {
@@ -259,18 +321,21 @@ mod tests {
         let b = create(&store, json!({})).unwrap();
         assert_eq!(b.id().len(), 36, "a fresh uuid");
         assert_eq!(store.len(), 2);
-        let ids: Vec<String> = store.list().into_iter().map(|s| s.id).collect();
+        let ids: Vec<String> = store.list("").into_iter().map(|s| s.id).collect();
         let mut sorted = ids.clone();
         sorted.sort();
         assert_eq!(ids, sorted);
-        assert_eq!(store.get("run-1").unwrap().detail().labels["env"], "ring");
-        store.delete("run-1").unwrap();
+        assert_eq!(
+            store.get("", "run-1").unwrap().detail().labels["env"],
+            "ring"
+        );
+        store.delete("", "run-1").unwrap();
         assert!(matches!(
-            store.get("run-1"),
+            store.get("", "run-1"),
             Err(OnlineError::SessionNotFound { .. })
         ));
         assert!(matches!(
-            store.delete("run-1"),
+            store.delete("", "run-1"),
             Err(OnlineError::SessionNotFound { .. })
         ));
         assert_eq!(store.len(), 1);
@@ -297,6 +362,45 @@ mod tests {
             create(&store, json!({})),
             Err(OnlineError::LimitExceeded { limit, .. }) if limit == "max_sessions"
         ));
+    }
+
+    #[test]
+    fn tenants_have_separate_namespaces_and_share_the_session_cap() {
+        let store = store(3);
+        let a = store.namespace("team-a");
+        let b = store.namespace("team-b");
+        let body = |id: &str| serde_json::from_value(json!({"id": id})).unwrap();
+        a.create(body("run-1")).unwrap();
+        // the same id in another namespace is another session
+        b.create(body("run-1")).unwrap();
+        assert!(matches!(
+            a.create(body("run-1")),
+            Err(OnlineError::SessionExists { .. })
+        ));
+        a.get("run-1").unwrap().ingest(batch(3)).unwrap();
+        assert_eq!(a.get("run-1").unwrap().summary().step, 3);
+        assert_eq!(b.get("run-1").unwrap().summary().step, 0);
+        a.create(body("only-a")).unwrap();
+        let ids = |ns: &Namespace| ns.list().into_iter().map(|s| s.id).collect::<Vec<_>>();
+        assert_eq!(ids(&a), ["only-a", "run-1"]);
+        assert_eq!(ids(&b), ["run-1"]);
+        assert!(matches!(
+            b.get("only-a"),
+            Err(OnlineError::SessionNotFound { .. })
+        ));
+        assert!(matches!(
+            b.delete("only-a"),
+            Err(OnlineError::SessionNotFound { .. })
+        ));
+        assert!(store.namespace("").list().is_empty());
+        // three sessions over both tenants reach the cap of 3
+        assert!(matches!(
+            store.namespace("team-c").create(body("x")),
+            Err(OnlineError::LimitExceeded { .. })
+        ));
+        b.delete("run-1").unwrap();
+        assert!(a.get("run-1").is_ok(), "b's delete left a's session alone");
+        assert_eq!(store.len(), 2);
     }
 
     #[test]
@@ -336,7 +440,11 @@ mod tests {
 
     #[test]
     fn the_history_ring_is_bounded_by_the_store_setting() {
-        let store = store(10).with_history_len(3);
+        let store = SessionStore::new(StoreLimits {
+            max_sessions: 10,
+            max_session_bytes: 64 * 1024 * 1024,
+        })
+        .with_history_len(3);
         let h = create(&store, json!({"config": {"h": 1, "w1": 2, "w2": 2}})).unwrap();
         h.ingest(batch(10)).unwrap();
         let ticks: Vec<u64> = h.history().iter().map(|e| e.tick).collect();

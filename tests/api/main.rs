@@ -4,6 +4,7 @@
 #[path = "../common/mod.rs"]
 mod common;
 
+mod auth;
 mod certificate_limits;
 mod helpers;
 mod ingest;
