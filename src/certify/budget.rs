@@ -245,9 +245,10 @@ pub fn estimate(input: &PathInput, model: &Model, opts: &Options) -> Estimate {
         let s2 = S.saturating_mul(S).saturating_mul(8);
         2u64.saturating_mul(s2).saturating_mul(A) + 12u64.saturating_mul(s2)
     };
-    // a node, its share of the plan, and the per-node arrays the assembly builds (τ, v, κ, g,
-    // the lemma bound, ∫v, one origin's deviations)
-    let node_bytes = std::mem::size_of::<Node>() as u64 + vec_overhead + 40 + 7 * 8;
+    // a node, its share of the plan, the per-node arrays the assembly builds (τ, v, κ, g, the
+    // lemma bound, ∫v, one origin's deviations), and 128 B of allocator slack per node measured
+    // on a 2-state path of 512,001 points (docs/certificates.md)
+    let node_bytes = std::mem::size_of::<Node>() as u64 + vec_overhead + 40 + 7 * 8 + 128;
     let nodes_bytes = points.saturating_mul(node_bytes);
     // every node's deviation from every tube origin
     let dev_bytes = points.saturating_mul(origins.saturating_mul(8));
