@@ -28,6 +28,16 @@ pub struct ServerConfig {
     pub data_dir: Option<PathBuf>,
     /// Longest `wait_ms` a long-poll may ask for.
     pub max_long_poll_ms: u64,
+    /// Longest an NDJSON stream may go without completing a line (408 `idle_timeout`; the
+    /// lines before stay applied).
+    pub ndjson_idle_timeout_ms: u64,
+    /// A connection must send a request's headers within this of opening or of its previous
+    /// answer: half-open and idle keep-alive connections are closed after it.
+    pub header_read_timeout_ms: u64,
+    /// A request's (JSON) body must arrive whole within this of its headers (408 past it).
+    pub request_timeout_ms: u64,
+    /// On SIGTERM/SIGINT, connections still open after this are closed.
+    pub shutdown_grace_ms: u64,
 }
 
 impl Default for ServerConfig {
@@ -36,6 +46,10 @@ impl Default for ServerConfig {
             bind: "127.0.0.1:8080".into(),
             data_dir: None,
             max_long_poll_ms: 60_000,
+            ndjson_idle_timeout_ms: 60_000,
+            header_read_timeout_ms: 30_000,
+            request_timeout_ms: 60_000,
+            shutdown_grace_ms: 10_000,
         }
     }
 }
@@ -51,6 +65,15 @@ pub struct LimitsConfig {
     pub max_session_bytes: u64,
     /// Per-tick history entries kept per session (a ring).
     pub history_len: usize,
+    /// Labels per session at most (400 past it).
+    pub max_labels: usize,
+    /// Bytes of one label, key plus value, at most (400 past it).
+    pub max_label_bytes: usize,
+    /// Open connections at most; more wait in the listen backlog until one closes.
+    pub max_connections: usize,
+    /// Requests handled at once at most; one more answers 503 `overloaded` with Retry-After
+    /// (`/healthz` and `/readyz` are exempt).
+    pub max_concurrent_requests: usize,
 }
 
 impl Default for LimitsConfig {
@@ -60,6 +83,10 @@ impl Default for LimitsConfig {
             max_body_bytes: 64 * 1024 * 1024,
             max_session_bytes: 512 * 1024 * 1024,
             history_len: 4096,
+            max_labels: crate::online::DEFAULT_MAX_LABELS,
+            max_label_bytes: crate::online::DEFAULT_MAX_LABEL_BYTES,
+            max_connections: 1024,
+            max_concurrent_requests: 512,
         }
     }
 }
@@ -199,6 +226,21 @@ impl Config {
 
     /// Values that parse but make no sense, refused by key.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        let (s, l) = (&self.server, &self.limits);
+        for (key, value) in [
+            ("server.ndjson_idle_timeout_ms", s.ndjson_idle_timeout_ms),
+            ("server.header_read_timeout_ms", s.header_read_timeout_ms),
+            ("server.request_timeout_ms", s.request_timeout_ms),
+            ("limits.max_connections", l.max_connections as u64),
+            (
+                "limits.max_concurrent_requests",
+                l.max_concurrent_requests as u64,
+            ),
+        ] {
+            if value == 0 {
+                return Err(invalid(key, "must be at least 1"));
+            }
+        }
         let c = &self.certify;
         for (key, value) in [
             ("certify.max_solves", c.max_solves),

@@ -11,5 +11,6 @@ pub mod cli;
 pub mod config;
 pub mod metrics;
 pub mod online;
+pub mod server;
 pub mod startup;
 pub mod telemetry;

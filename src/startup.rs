@@ -3,7 +3,7 @@
 use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::middleware::{self, Next};
@@ -19,11 +19,13 @@ use utoipa_axum::router::OpenApiRouter;
 
 use crate::api;
 use crate::api::auth::{authenticate, Authenticator};
+use crate::api::limits::{request_limits, RequestLimits};
 use crate::certify::jobs::JobQueue;
 use crate::certify::Limits;
 use crate::config::Config;
 use crate::metrics::Metrics;
 use crate::online::{SessionStore, StoreLimits};
+use crate::server::ConnectionLimits;
 
 /// Everything a handler may need. Cheap to clone.
 #[derive(Clone)]
@@ -34,6 +36,8 @@ pub struct AppState {
     pub certificates: Arc<JobQueue>,
     /// The tenants and their token hashes (`[auth]`).
     pub auth: Arc<Authenticator>,
+    /// The concurrency limit and the request body deadline.
+    pub request_limits: Arc<RequestLimits>,
     pub shutdown: Shutdown,
 }
 
@@ -59,6 +63,8 @@ impl AppState {
         let sessions = SessionStore::new(StoreLimits {
             max_sessions: config.limits.max_sessions,
             max_session_bytes: config.limits.max_session_bytes,
+            max_labels: config.limits.max_labels,
+            max_label_bytes: config.limits.max_label_bytes,
         })
         .with_history_len(config.limits.history_len);
         let metrics = Arc::new(Metrics::new(config.metrics.per_session));
@@ -75,6 +81,10 @@ impl AppState {
             sessions: Arc::new(sessions),
             certificates: Arc::new(certificates),
             auth: Arc::new(Authenticator::new(&config.auth)),
+            request_limits: Arc::new(RequestLimits::new(
+                config.limits.max_concurrent_requests,
+                Duration::from_millis(config.server.request_timeout_ms),
+            )),
             shutdown: Shutdown::default(),
             config: Arc::new(config),
         }
@@ -98,6 +108,7 @@ pub fn router(state: AppState) -> Router {
         .split_for_parts();
     let mut openapi = openapi;
     api::auth::document(&mut openapi);
+    api::limits::document(&mut openapi);
     let openapi = Arc::new(openapi);
     let body_limit = state.config.limits.max_body_bytes;
     routes
@@ -111,7 +122,13 @@ pub fn router(state: AppState) -> Router {
         .fallback(|uri: axum::http::Uri| async move {
             api::ApiError::not_found(format!("no route for `{}`", uri.path()))
         })
-        // Inside the metrics layer, so 401s are counted under their route like any answer.
+        // Innermost first: the per-request bounds, then auth (an unauthenticated request takes
+        // no concurrency permit), both inside the metrics layer so their 401/408/503 answers
+        // are counted under their route like any other.
+        .layer(middleware::from_fn_with_state(
+            state.request_limits.clone(),
+            request_limits,
+        ))
         .layer(middleware::from_fn_with_state(
             state.auth.clone(),
             authenticate,
@@ -226,15 +243,20 @@ impl Application {
         }
         let shutdown = self.state.shutdown.clone();
         let certificates = self.state.certificates.clone();
-        axum::serve(self.listener, self.router)
-            .with_graceful_shutdown(async move {
-                signal.await;
-                shutdown.trigger();
-                // Running certificates stop at their next checkpoint (well within a second),
-                // so `?wait=true` requests answer and the drain is not held up by a job.
-                certificates.shutdown();
-            })
-            .await
+        let config = &self.state.config;
+        let limits = ConnectionLimits {
+            max_connections: config.limits.max_connections,
+            header_read_timeout: Duration::from_millis(config.server.header_read_timeout_ms),
+            grace: Duration::from_millis(config.server.shutdown_grace_ms),
+        };
+        crate::server::serve(self.listener, self.router, limits, async move {
+            signal.await;
+            shutdown.trigger();
+            // Running certificates stop at their next checkpoint (well within a second),
+            // so `?wait=true` requests answer and the drain is not held up by a job.
+            certificates.shutdown();
+        })
+        .await
     }
 }
 

@@ -79,6 +79,14 @@ impl IntoResponse for ApiError {
             },
         };
         let mut response = (self.status, axum::Json(body)).into_response();
+        if matches!(
+            self.status,
+            StatusCode::TOO_MANY_REQUESTS | StatusCode::SERVICE_UNAVAILABLE
+        ) {
+            response
+                .headers_mut()
+                .insert(axum::http::header::RETRY_AFTER, retry_after());
+        }
         if self.status == StatusCode::UNAUTHORIZED {
             // RFC 6750 §3: a 401 names the scheme it expects.
             response.headers_mut().insert(
@@ -165,6 +173,14 @@ impl From<JsonRejection> for ApiError {
             other => ApiError::new(other.status(), "bad_request", other.body_text()),
         }
     }
+}
+
+/// The pause every 429 and 503 asks for, in seconds: the caps behind them (sessions, the
+/// certificate pool, concurrent requests, a server stopping) free within about that long.
+pub const RETRY_AFTER_SECONDS: u64 = 1;
+
+pub fn retry_after() -> axum::http::HeaderValue {
+    axum::http::HeaderValue::from(RETRY_AFTER_SECONDS)
 }
 
 /// Result alias for handlers.

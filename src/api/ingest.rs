@@ -11,6 +11,7 @@
 //! - every accepted batch and snapshot is recorded in the metrics.
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use axum::body::Body;
 use axum::extract::{Path, Request, State};
@@ -155,6 +156,10 @@ async fn ingest_ndjson(
     body: Body,
 ) -> Response {
     let limit = state.config.limits.max_body_bytes;
+    // A stream may live for hours, but not stall: each line must complete within the idle
+    // timeout of the one before it (or of the stream's start), however the bytes trickle in.
+    let idle = Duration::from_millis(state.config.server.ndjson_idle_timeout_ms);
+    let mut deadline = tokio::time::Instant::now() + idle;
     let mut stream = body.into_data_stream();
     let mut buffer: Vec<u8> = Vec::new();
     let mut line_no: u64 = 0;
@@ -181,11 +186,35 @@ async fn ingest_ndjson(
                 applied_transitions: progress.accepted,
             },
         };
-        (error.status, axum::Json(body)).into_response()
+        let mut response = (error.status, axum::Json(body)).into_response();
+        if error.status == StatusCode::SERVICE_UNAVAILABLE {
+            response.headers_mut().insert(
+                axum::http::header::RETRY_AFTER,
+                crate::api::error::retry_after(),
+            );
+        }
+        response
     };
     loop {
         let next = tokio::select! {
             next = stream.next() => next,
+            () = tokio::time::sleep_until(deadline) => {
+                let error = ApiError::new(
+                    StatusCode::REQUEST_TIMEOUT,
+                    "idle_timeout",
+                    format!(
+                        "no complete line for {} ms (`server.ndjson_idle_timeout_ms`); resend the \
+                         rest of the stream",
+                        idle.as_millis()
+                    ),
+                );
+                let mut response = fail(error, line_no + 1, &progress);
+                response.headers_mut().insert(
+                    axum::http::header::CONNECTION,
+                    axum::http::HeaderValue::from_static("close"),
+                );
+                return response;
+            }
             () = state.shutdown.wait() => {
                 let error = ApiError::new(
                     StatusCode::SERVICE_UNAVAILABLE,
@@ -221,6 +250,7 @@ async fn ingest_ndjson(
             if let Err(error) = apply_line(&state, &sessions, &handle, line, &mut progress).await {
                 return fail(error, line_no, &progress);
             }
+            deadline = tokio::time::Instant::now() + idle;
             start = end + 1;
             search = start;
         }

@@ -7,6 +7,7 @@ pub mod certificates;
 pub mod error;
 pub mod extract;
 pub mod ingest;
+pub mod limits;
 pub mod ops;
 pub mod schedule;
 pub mod sessions;

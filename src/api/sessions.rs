@@ -178,7 +178,7 @@ pub struct CreatedSession {
     request_body(content = CreateSession, description = "`{id?, config?, labels?}` (SPEC §1.1)", content_type = "application/json"),
     responses(
         (status = 201, description = "`{id, config, labels, schedule}`", body = CreatedSession),
-        (status = 400, description = "bad config; `field` names it"),
+        (status = 400, description = "bad config; `field` names it (also: more than `limits.max_labels` labels, or one over `limits.max_label_bytes`)"),
         (status = 409, description = "the id exists"),
         (status = 415, description = "not `application/json`"),
         (status = 429, description = "session cap reached"),

@@ -27,4 +27,7 @@ pub use session::{
     IngestOutcome, QSnapshot, Session, SessionDetail, SessionSummary, SnapshotOutcome,
     TransitionBatch,
 };
-pub use store::{CreateSession, Namespace, SessionHandle, SessionStore, StoreLimits};
+pub use store::{
+    CreateSession, Namespace, SessionHandle, SessionStore, StoreLimits, DEFAULT_MAX_LABELS,
+    DEFAULT_MAX_LABEL_BYTES,
+};

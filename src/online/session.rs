@@ -36,6 +36,14 @@ use crate::online::{HistoryEntry, OnlineError, Result, Schedule, SessionConfig};
 pub const DEFAULT_HISTORY_LEN: usize = 4096;
 /// Distinct future periods that may hold pending snapshots.
 const MAX_PENDING_PERIODS: usize = 4096;
+/// Bytes the labels hold: their text plus two `String`s and a B-tree slot per label.
+pub fn labels_bytes(labels: &BTreeMap<String, String>) -> u64 {
+    labels
+        .iter()
+        .map(|(k, v)| (k.len() + v.len()) as u64 + 2 * 24 + 16)
+        .sum()
+}
+
 /// Approximate bytes of one history entry (a schedule object), for `memory_bytes`.
 pub const HISTORY_ENTRY_BYTES: u64 = std::mem::size_of::<HistoryEntry>() as u64;
 
@@ -725,6 +733,7 @@ impl Session {
             + 48 * self.pending_gaps.len() as u64
             + HISTORY_ENTRY_BYTES * self.history.capacity() as u64
             + self.tracker.heap_bytes()
+            + labels_bytes(&self.labels)
     }
 
     /// Bytes of the windows and key accumulators alone (no history), for the memory target.

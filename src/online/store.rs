@@ -19,7 +19,7 @@ use serde::Deserialize;
 use tokio::sync::watch;
 use utoipa::ToSchema;
 
-use crate::online::session::{DEFAULT_HISTORY_LEN, HISTORY_ENTRY_BYTES};
+use crate::online::session::{labels_bytes, DEFAULT_HISTORY_LEN, HISTORY_ENTRY_BYTES};
 use crate::online::{
     HistoryEntry, IngestOutcome, OnlineError, QSnapshot, Result, Schedule, Session, SessionConfig,
     SessionConfigInput, SessionDetail, SessionSummary, SnapshotOutcome, TransitionBatch,
@@ -29,9 +29,18 @@ use crate::online::{
 #[derive(Clone, Debug)]
 pub struct StoreLimits {
     pub max_sessions: usize,
-    /// A session whose config's memory estimate exceeds this is refused at creation.
+    /// A session whose config's memory estimate (labels included) exceeds this is refused at
+    /// creation.
     pub max_session_bytes: u64,
+    /// Labels per session at most.
+    pub max_labels: usize,
+    /// Bytes of one label (key plus value) at most.
+    pub max_label_bytes: usize,
 }
+
+/// Defaults of the label caps (the config's `limits.max_labels`, `limits.max_label_bytes`).
+pub const DEFAULT_MAX_LABELS: usize = 64;
+pub const DEFAULT_MAX_LABEL_BYTES: usize = 1024;
 
 /// `POST /v1/sessions` body.
 #[derive(Clone, Debug, Default, Deserialize, ToSchema)]
@@ -100,6 +109,35 @@ impl SessionStore {
         self.sessions.write().unwrap_or_else(|e| e.into_inner())
     }
 
+    /// Labels within `max_labels` and `max_label_bytes` (400 naming the label otherwise).
+    fn check_labels(&self, labels: &BTreeMap<String, String>) -> Result<()> {
+        if labels.len() > self.limits.max_labels {
+            return Err(OnlineError::InvalidConfig {
+                field: "labels".into(),
+                message: format!(
+                    "{} labels, above the server's limit of {} (`limits.max_labels`)",
+                    labels.len(),
+                    self.limits.max_labels
+                ),
+            });
+        }
+        for (key, value) in labels {
+            let bytes = key.len() + value.len();
+            if bytes > self.limits.max_label_bytes {
+                let shown: String = key.chars().take(64).collect();
+                return Err(OnlineError::InvalidConfig {
+                    field: format!("labels.{shown}"),
+                    message: format!(
+                        "label of {bytes} bytes (key and value), above the server's limit of {} \
+                         (`limits.max_label_bytes`)",
+                        self.limits.max_label_bytes
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
     /// The store as `tenant` sees it.
     pub fn namespace(self: &Arc<Self>, tenant: &str) -> Namespace {
         Namespace {
@@ -112,8 +150,10 @@ impl SessionStore {
     /// already has, a bad config, or a server cap.
     pub fn create(&self, tenant: &str, request: CreateSession) -> Result<Arc<SessionHandle>> {
         let config = SessionConfig::resolve(&request.config)?;
-        let estimate =
-            config.memory_estimate_bytes() + self.history_len as u64 * HISTORY_ENTRY_BYTES;
+        self.check_labels(&request.labels)?;
+        let estimate = config.memory_estimate_bytes()
+            + self.history_len as u64 * HISTORY_ENTRY_BYTES
+            + labels_bytes(&request.labels);
         if estimate > self.limits.max_session_bytes {
             return Err(OnlineError::InvalidConfig {
                 field: "w1".into(),
@@ -299,6 +339,8 @@ mod tests {
         Arc::new(SessionStore::new(StoreLimits {
             max_sessions,
             max_session_bytes: 64 * 1024 * 1024,
+            max_labels: 4,
+            max_label_bytes: 32,
         }))
     }
 
@@ -404,6 +446,32 @@ mod tests {
     }
 
     #[test]
+    fn labels_are_capped_in_count_and_size_and_counted_in_the_sessions_memory() {
+        let store = store(10);
+        let labels = |n: usize, len: usize| -> serde_json::Value {
+            (0..n)
+                .map(|i| (format!("k{i}"), serde_json::Value::from("v".repeat(len))))
+                .collect::<serde_json::Map<_, _>>()
+                .into()
+        };
+        assert!(matches!(
+            create(&store, json!({"labels": labels(5, 1)})),
+            Err(OnlineError::InvalidConfig { field, message }) if field == "labels" && message.contains("max_labels")
+        ));
+        assert!(matches!(
+            create(&store, json!({"labels": labels(1, 31)})),
+            Err(OnlineError::InvalidConfig { field, message }) if field == "labels.k0" && message.contains("max_label_bytes")
+        ));
+        let bare = create(&store, json!({})).unwrap().detail().memory_bytes;
+        let labelled = create(&store, json!({"labels": labels(4, 30)}))
+            .unwrap()
+            .detail()
+            .memory_bytes;
+        assert!(labelled >= bare + 4 * 32, "{bare} → {labelled}");
+        assert!(store.len() == 2);
+    }
+
+    #[test]
     fn a_session_over_the_memory_budget_is_refused_at_creation() {
         let store = store(10);
         let huge = json!({"config": {"w1": 10_000_000, "features": {"vector": {"dim": 512}}}});
@@ -443,6 +511,8 @@ mod tests {
         let store = SessionStore::new(StoreLimits {
             max_sessions: 10,
             max_session_bytes: 64 * 1024 * 1024,
+            max_labels: 4,
+            max_label_bytes: 32,
         })
         .with_history_len(3);
         let h = create(&store, json!({"config": {"h": 1, "w1": 2, "w2": 2}})).unwrap();

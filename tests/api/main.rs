@@ -8,6 +8,7 @@ mod auth;
 mod certificate_limits;
 mod helpers;
 mod ingest;
+mod limits;
 mod proto;
 mod proxies;
 mod sessions;
