@@ -194,6 +194,10 @@ pub struct Application {
 impl Application {
     /// Bind the configured address (port 0 picks a free one) and build the router.
     pub async fn build(config: Config) -> std::io::Result<Application> {
+        // `Config::load` validates too; a config built in code (tests, embedders) is checked here.
+        config
+            .validate()
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e.to_string()))?;
         // faer's rayon pool and tokio share the cores: one setting for the whole process.
         faer::set_global_parallelism(match config.certify.faer_threads {
             0 | 1 => faer::Par::Seq,

@@ -93,7 +93,8 @@ pub async fn request_limits(
             }
         }
     };
-    if is_ndjson(&request) {
+    // NDJSON streams have their idle timeout; an empty body (most GETs) has nothing to time.
+    if is_ndjson(&request) || request.body().is_end_stream() {
         return next.run(request).await;
     }
     let timed_out = Arc::new(AtomicBool::new(false));
