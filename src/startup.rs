@@ -38,6 +38,8 @@ pub struct AppState {
     pub auth: Arc<Authenticator>,
     /// The concurrency limit and the request body deadline.
     pub request_limits: Arc<RequestLimits>,
+    /// The latest `/metrics` text and when its rendering began (see `api::ops`).
+    pub metrics_render: Arc<tokio::sync::Mutex<Option<(Instant, axum::body::Bytes)>>>,
     pub shutdown: Shutdown,
 }
 
@@ -81,6 +83,7 @@ impl AppState {
             sessions: Arc::new(sessions),
             certificates: Arc::new(certificates),
             auth: Arc::new(Authenticator::new(&config.auth)),
+            metrics_render: Arc::default(),
             request_limits: Arc::new(RequestLimits::new(
                 config.limits.max_concurrent_requests,
                 Duration::from_millis(config.server.request_timeout_ms),

@@ -1,5 +1,14 @@
 //! Liveness, readiness, Prometheus metrics and the OpenAPI document.
+//!
+//! `/metrics` renders on the blocking pool, never on the async runtime (with 10,000 sessions a
+//! scrape is ~14 MiB and ~0.5 s of CPU), and concurrent scrapes share one rendering: a scrape
+//! that finds one running waits for it and reuses its text when that rendering began after the
+//! scrape arrived (so an answer never shows the state from before its request), and renders
+//! anew otherwise. Two scrapers in a loop then cost one core, not two plus the runtime.
 
+use std::time::Instant;
+
+use axum::body::Bytes;
 use axum::extract::State;
 use axum::http::header;
 use axum::response::IntoResponse;
@@ -8,7 +17,7 @@ use utoipa::ToSchema;
 use utoipa_axum::{router::OpenApiRouter, routes};
 
 use crate::api::auth::Tenant;
-use crate::api::Json;
+use crate::api::{ApiError, Json};
 use crate::config::MetricsAccess;
 use crate::startup::AppState;
 
@@ -56,15 +65,34 @@ pub async fn readyz(State(state): State<AppState>) -> Json<Ready> {
         (status = 200, description = "Prometheus text format", content_type = "text/plain"),
         (status = 401, description = "`auth.metrics = \"token\"` and no valid bearer token"),
     ))]
-pub async fn metrics(State(state): State<AppState>, tenant: Tenant) -> impl IntoResponse {
+pub async fn metrics(
+    State(state): State<AppState>,
+    tenant: Tenant,
+) -> Result<impl IntoResponse, ApiError> {
+    let arrived = Instant::now();
     state.metrics.sessions.set(state.sessions.len() as i64);
     let auth = &state.config.auth;
-    let text = if auth.enabled && auth.metrics == MetricsAccess::Token {
-        state
-            .metrics
-            .encode_sessions(|session| tenant.owns_series(session))
+    let metrics = state.metrics.clone();
+    let text: Bytes = if auth.enabled && auth.metrics == MetricsAccess::Token {
+        // per tenant: rendered for this request alone
+        tokio::task::spawn_blocking(move || {
+            Bytes::from(metrics.encode_sessions(|session| tenant.owns_series(session)))
+        })
+        .await
+        .map_err(ApiError::internal)?
     } else {
-        state.metrics.encode()
+        let mut last = state.metrics_render.lock().await;
+        match &*last {
+            Some((began, text)) if *began >= arrived => text.clone(),
+            _ => {
+                let began = Instant::now();
+                let text = tokio::task::spawn_blocking(move || Bytes::from(metrics.encode()))
+                    .await
+                    .map_err(ApiError::internal)?;
+                *last = Some((began, text.clone()));
+                text
+            }
+        }
     };
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text)
+    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text))
 }

@@ -424,3 +424,39 @@ async fn the_openapi_document_lists_the_408_and_503_of_the_bounds() {
     assert!(get["503"].is_object() && get["408"].is_null(), "{get}");
     assert!(doc["paths"]["/healthz"]["get"]["responses"]["503"].is_null());
 }
+
+#[tokio::test]
+async fn concurrent_scrapes_share_a_rendering_and_a_later_scrape_sees_what_came_before_it() {
+    let app = spawn_app_with(|_| {}).await;
+    for i in 0..50 {
+        let (status, _) = app
+            .post_json("/v1/sessions", &json!({"id": format!("m-{i}")}))
+            .await;
+        assert_eq!(status, 201);
+    }
+    let scrape = || {
+        let client = app.client.clone();
+        let url = app.url("/metrics");
+        async move {
+            let response = client.get(url).send().await.unwrap();
+            assert_eq!(response.status(), 200);
+            response.text().await.unwrap()
+        }
+    };
+    let texts = futures::future::join_all((0..8).map(|_| scrape())).await;
+    for text in &texts {
+        assert!(text.contains(r#"session="m-49""#));
+    }
+    // one more session, then a scrape: it must not be served an older rendering
+    let (status, _) = app.post_json("/v1/sessions", &json!({"id": "late"})).await;
+    assert_eq!(status, 201);
+    assert!(scrape().await.contains(r#"session="late""#));
+    let response = app
+        .client
+        .delete(app.url("/v1/sessions/late"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 204);
+    assert!(!scrape().await.contains(r#"session="late""#));
+}
