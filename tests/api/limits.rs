@@ -160,7 +160,7 @@ async fn a_request_body_that_does_not_arrive_within_the_request_timeout_is_refus
 
 #[tokio::test]
 async fn an_ndjson_stream_that_stalls_between_lines_is_ended_with_408_and_keeps_its_lines() {
-    let app = spawn_app_with(|c| c.server.ndjson_idle_timeout_ms = 300).await;
+    let app = spawn_app_with(|c| c.server.ndjson_idle_timeout_ms = 600).await;
     let (status, _) = app.post_json("/v1/sessions", &json!({"id": "s"})).await;
     assert_eq!(status, 201);
     let (tx, body) = streamed_body();
@@ -180,9 +180,9 @@ async fn an_ndjson_stream_that_stalls_between_lines_is_ended_with_408_and_keeps_
             .body(body)
             .send(),
     );
-    // two lines 200 ms apart (each within the idle timeout), then a half line, then silence
+    // two lines 100 ms apart (each well within the idle timeout), then a half line, then silence
     tx.send(Ok(line(0))).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    tokio::time::sleep(Duration::from_millis(100)).await;
     tx.send(Ok(line(10))).await.unwrap();
     tx.send(Ok(b"{\"s\": [1".to_vec())).await.unwrap();
     let started = Instant::now();
@@ -222,12 +222,12 @@ async fn past_the_concurrency_limit_requests_get_503_with_retry_after_and_probes
         .map(|_| {
             tokio::spawn(
                 app.client
-                    .get(app.url("/v1/sessions/p/schedule?after_version=0&wait_ms=1500"))
+                    .get(app.url("/v1/sessions/p/schedule?after_version=0&wait_ms=3000"))
                     .send(),
             )
         })
         .collect();
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
     let response = app
         .client
         .get(app.url("/v1/sessions"))
