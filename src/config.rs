@@ -15,6 +15,7 @@ pub struct Config {
     pub limits: LimitsConfig,
     pub metrics: MetricsConfig,
     pub certify: CertifyConfig,
+    pub auth: AuthConfig,
     pub log: LogConfig,
 }
 
@@ -27,6 +28,16 @@ pub struct ServerConfig {
     pub data_dir: Option<PathBuf>,
     /// Longest `wait_ms` a long-poll may ask for.
     pub max_long_poll_ms: u64,
+    /// Longest an NDJSON stream may go without completing a line (408 `idle_timeout`; the
+    /// lines before stay applied).
+    pub ndjson_idle_timeout_ms: u64,
+    /// A connection must send a request's headers within this of opening or of its previous
+    /// answer: half-open and idle keep-alive connections are closed after it.
+    pub header_read_timeout_ms: u64,
+    /// A request's (JSON) body must arrive whole within this of its headers (408 past it).
+    pub request_timeout_ms: u64,
+    /// On SIGTERM/SIGINT, connections still open after this are closed.
+    pub shutdown_grace_ms: u64,
 }
 
 impl Default for ServerConfig {
@@ -35,6 +46,10 @@ impl Default for ServerConfig {
             bind: "127.0.0.1:8080".into(),
             data_dir: None,
             max_long_poll_ms: 60_000,
+            ndjson_idle_timeout_ms: 60_000,
+            header_read_timeout_ms: 30_000,
+            request_timeout_ms: 60_000,
+            shutdown_grace_ms: 10_000,
         }
     }
 }
@@ -50,6 +65,15 @@ pub struct LimitsConfig {
     pub max_session_bytes: u64,
     /// Per-tick history entries kept per session (a ring).
     pub history_len: usize,
+    /// Labels per session at most (400 past it).
+    pub max_labels: usize,
+    /// Bytes of one label, key plus value, at most (400 past it).
+    pub max_label_bytes: usize,
+    /// Open connections at most; more wait in the listen backlog until one closes.
+    pub max_connections: usize,
+    /// Requests handled at once at most; one more answers 503 `overloaded` with Retry-After
+    /// (`/healthz` and `/readyz` are exempt).
+    pub max_concurrent_requests: usize,
 }
 
 impl Default for LimitsConfig {
@@ -59,6 +83,10 @@ impl Default for LimitsConfig {
             max_body_bytes: 64 * 1024 * 1024,
             max_session_bytes: 512 * 1024 * 1024,
             history_len: 4096,
+            max_labels: crate::online::DEFAULT_MAX_LABELS,
+            max_label_bytes: crate::online::DEFAULT_MAX_LABEL_BYTES,
+            max_connections: 1024,
+            max_concurrent_requests: 512,
         }
     }
 }
@@ -87,6 +115,13 @@ pub struct CertifyConfig {
     pub keep_finished: usize,
     /// Threads faer may use inside one solve.
     pub faer_threads: usize,
+    /// MDP solves one job may make: its planned evaluation points are checked at submission
+    /// (422 past it), and the solves it actually makes (kinks add some) while it runs.
+    pub max_solves: u64,
+    /// Planned solves × S × A of one job (422 past it).
+    pub max_work: u64,
+    /// Predicted peak memory of one job in bytes (422 past it).
+    pub max_job_bytes: u64,
 }
 
 impl Default for CertifyConfig {
@@ -96,9 +131,53 @@ impl Default for CertifyConfig {
             queue_capacity: 8,
             keep_finished: 256,
             faer_threads: 1,
+            max_solves: 1_000_000,
+            max_work: 200_000_000,
+            max_job_bytes: 2 << 30,
         }
     }
 }
+
+/// Bearer-token authentication and tenancy (off by default, for local use on loopback).
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuthConfig {
+    /// Every route but `/healthz`, `/readyz`, `/v1/openapi.json` (and `/metrics` unless
+    /// `metrics = "token"`) needs `Authorization: Bearer <token>` of a configured tenant.
+    pub enabled: bool,
+    /// Who may read `/metrics` while auth is enabled.
+    pub metrics: MetricsAccess,
+    /// The tenants and the SHA-256 of their tokens.
+    pub tenants: Vec<TenantConfig>,
+}
+
+/// `/metrics` under authentication.
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum MetricsAccess {
+    /// Anyone who reaches the port reads every series (protect the port instead).
+    #[default]
+    Open,
+    /// A tenant's token is needed; a tenant sees the service-wide series and its own sessions'
+    /// series only, unless it has `scrape_all`.
+    Token,
+}
+
+/// One tenant: a namespace of sessions and certificates, and the hash of its bearer token.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TenantConfig {
+    /// 1–64 characters of `[A-Za-z0-9._-]`.
+    pub name: String,
+    /// Lower- or upper-case hex of SHA-256 of the token (`printf %s "$TOKEN" | sha256sum`).
+    pub token_sha256: String,
+    /// May read every session's series on a token-protected `/metrics` (the scraper's tenant).
+    #[serde(default)]
+    pub scrape_all: bool,
+}
+
+/// Longest tenant name.
+pub const MAX_TENANT_NAME: usize = 64;
 
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -119,23 +198,125 @@ impl Default for LogConfig {
 }
 
 #[derive(Debug, thiserror::Error)]
-#[error("configuration: {0}")]
-pub struct ConfigError(#[from] Box<figment::Error>);
+pub enum ConfigError {
+    /// The file or the environment could not be read or does not parse (names the key).
+    #[error("configuration: {0}")]
+    Load(#[from] Box<figment::Error>),
+    /// A value parses but is out of range.
+    #[error("configuration: `{key}`: {message}")]
+    Invalid { key: String, message: String },
+}
+
+fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key: key.to_owned(),
+        message: message.into(),
+    }
+}
 
 impl Config {
-    /// Defaults, then `file` (if given), then the environment.
+    /// Defaults, then `file` (if given), then the environment; then [`Config::validate`].
     pub fn load(file: Option<&Path>) -> Result<Config, ConfigError> {
-        Self::figment(file)
+        let config: Config = Self::figment(file)
             .extract()
-            .map_err(|e| ConfigError(Box::new(e)))
+            .map_err(|e| ConfigError::Load(Box::new(e)))?;
+        config.validate()?;
+        Ok(config)
     }
 
+    /// Values that parse but make no sense, refused by key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let (s, l) = (&self.server, &self.limits);
+        for (key, value) in [
+            ("server.ndjson_idle_timeout_ms", s.ndjson_idle_timeout_ms),
+            ("server.header_read_timeout_ms", s.header_read_timeout_ms),
+            ("server.request_timeout_ms", s.request_timeout_ms),
+            ("limits.max_connections", l.max_connections as u64),
+            (
+                "limits.max_concurrent_requests",
+                l.max_concurrent_requests as u64,
+            ),
+        ] {
+            if value == 0 {
+                return Err(invalid(key, "must be at least 1"));
+            }
+        }
+        let c = &self.certify;
+        for (key, value) in [
+            ("certify.max_solves", c.max_solves),
+            ("certify.max_work", c.max_work),
+            ("certify.max_job_bytes", c.max_job_bytes),
+        ] {
+            if value == 0 {
+                return Err(invalid(
+                    key,
+                    "must be at least 1 (0 would refuse every certificate)",
+                ));
+            }
+        }
+        self.auth.validate()
+    }
+}
+
+impl AuthConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if self.enabled && self.tenants.is_empty() {
+            return Err(invalid(
+                "auth.tenants",
+                "auth is enabled but no tenant is configured, so every request would be refused",
+            ));
+        }
+        for (i, tenant) in self.tenants.iter().enumerate() {
+            let name = &tenant.name;
+            let ok = !name.is_empty()
+                && name.len() <= MAX_TENANT_NAME
+                && name
+                    .bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+            if !ok {
+                return Err(invalid(
+                    &format!("auth.tenants[{i}].name"),
+                    format!(
+                        "must be 1..={MAX_TENANT_NAME} characters of [A-Za-z0-9._-], got {name:?}"
+                    ),
+                ));
+            }
+            let hash = &tenant.token_sha256;
+            if hash.len() != 64 || !hash.bytes().all(|b| b.is_ascii_hexdigit()) {
+                return Err(invalid(
+                    &format!("auth.tenants[{i}].token_sha256"),
+                    format!(
+                        "must be the 64 hex digits of SHA-256 of the token, got {} characters",
+                        hash.len()
+                    ),
+                ));
+            }
+            for (j, earlier) in self.tenants[..i].iter().enumerate() {
+                if earlier.name == *name {
+                    return Err(invalid(
+                        &format!("auth.tenants[{i}].name"),
+                        format!("tenant {name:?} is configured twice (also auth.tenants[{j}])"),
+                    ));
+                }
+                if earlier.token_sha256.eq_ignore_ascii_case(hash) {
+                    return Err(invalid(
+                        &format!("auth.tenants[{i}].token_sha256"),
+                        format!("the same token as auth.tenants[{j}] ({:?}): a token must name one tenant", earlier.name),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Config {
     fn figment(file: Option<&Path>) -> Figment {
         let mut figment = Figment::from(Serialized::defaults(Config::default()));
         if let Some(path) = file {
             figment = figment.merge(Toml::file_exact(path));
         }
-        const SECTIONS: [&str; 5] = ["server", "limits", "metrics", "certify", "log"];
+        const SECTIONS: [&str; 6] = ["server", "limits", "metrics", "certify", "auth", "log"];
         // Keys reach `filter` and `map` in the case they were written (figment lowercases later).
         let env = Env::prefixed("HTSCHED_")
             .filter(|key| {
@@ -189,6 +370,68 @@ mod tests {
         let mut expected = Config::default();
         expected.server.bind = "0.0.0.0:8080".into();
         assert_eq!(config, expected);
+    }
+
+    #[test]
+    fn a_zero_certificate_limit_is_refused_by_key() {
+        figment::Jail::expect_with(|jail| {
+            jail.set_env("HTSCHED_CERTIFY__MAX_SOLVES", "0");
+            let err = Config::load(None).unwrap_err();
+            assert!(err.to_string().contains("certify.max_solves"), "{err}");
+            Ok(())
+        });
+    }
+
+    const HASH_A: &str = "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08";
+    const HASH_B: &str = "60303ae22b998861bce3b28f33eec1be758a213c86c93c076dbe9f558c11c752";
+
+    #[test]
+    fn tenants_are_read_from_the_file_and_auth_is_switched_on_from_the_environment() {
+        figment::Jail::expect_with(|jail| {
+            jail.create_file(
+                "auth.toml",
+                &format!(
+                    "[auth]\nmetrics = \"token\"\n[[auth.tenants]]\nname = \"team-a\"\ntoken_sha256 = \"{HASH_A}\"\n\
+                     [[auth.tenants]]\nname = \"prometheus\"\ntoken_sha256 = \"{HASH_B}\"\nscrape_all = true\n"
+                ),
+            )?;
+            let config = Config::load(Some(Path::new("auth.toml"))).expect("config loads");
+            assert!(!config.auth.enabled, "off unless switched on");
+            jail.set_env("HTSCHED_AUTH__ENABLED", "true");
+            let config = Config::load(Some(Path::new("auth.toml"))).expect("config loads");
+            assert!(config.auth.enabled);
+            assert_eq!(config.auth.metrics, MetricsAccess::Token);
+            assert_eq!(config.auth.tenants.len(), 2);
+            assert!(config.auth.tenants[1].scrape_all && !config.auth.tenants[0].scrape_all);
+            Ok(())
+        });
+    }
+
+    #[test]
+    fn bad_auth_settings_are_refused_by_key() {
+        let tenant = |name: &str, hash: &str| TenantConfig {
+            name: name.into(),
+            token_sha256: hash.into(),
+            scrape_all: false,
+        };
+        let check = |enabled: bool, tenants: Vec<TenantConfig>| {
+            let mut config = Config::default();
+            config.auth.enabled = enabled;
+            config.auth.tenants = tenants;
+            config.validate().err().map(|e| e.to_string())
+        };
+        assert_eq!(check(false, vec![]), None);
+        assert!(check(true, vec![]).unwrap().contains("auth.tenants"));
+        assert_eq!(check(true, vec![tenant("team-a", HASH_A)]), None);
+        let err = check(true, vec![tenant("team a", HASH_A)]).unwrap();
+        assert!(err.contains("auth.tenants[0].name"), "{err}");
+        let err = check(true, vec![tenant("team-a", "abc")]).unwrap();
+        assert!(err.contains("auth.tenants[0].token_sha256"), "{err}");
+        let err = check(true, vec![tenant("a", HASH_A), tenant("a", HASH_B)]).unwrap();
+        assert!(err.contains("auth.tenants[1].name"), "{err}");
+        let upper = HASH_A.to_ascii_uppercase();
+        let err = check(true, vec![tenant("a", HASH_A), tenant("b", &upper)]).unwrap();
+        assert!(err.contains("auth.tenants[1].token_sha256"), "{err}");
     }
 
     #[test]

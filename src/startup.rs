@@ -3,7 +3,7 @@
 use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::middleware::{self, Next};
@@ -18,10 +18,14 @@ use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 
 use crate::api;
+use crate::api::auth::{authenticate, Authenticator};
+use crate::api::limits::{request_limits, RequestLimits};
 use crate::certify::jobs::JobQueue;
+use crate::certify::Limits;
 use crate::config::Config;
 use crate::metrics::Metrics;
 use crate::online::{SessionStore, StoreLimits};
+use crate::server::ConnectionLimits;
 
 /// Everything a handler may need. Cheap to clone.
 #[derive(Clone)]
@@ -30,6 +34,12 @@ pub struct AppState {
     pub sessions: Arc<SessionStore>,
     pub metrics: Arc<Metrics>,
     pub certificates: Arc<JobQueue>,
+    /// The tenants and their token hashes (`[auth]`).
+    pub auth: Arc<Authenticator>,
+    /// The concurrency limit and the request body deadline.
+    pub request_limits: Arc<RequestLimits>,
+    /// The latest `/metrics` text and when its rendering began (see `api::ops`).
+    pub metrics_render: Arc<tokio::sync::Mutex<Option<(Instant, axum::body::Bytes)>>>,
     pub shutdown: Shutdown,
 }
 
@@ -55,16 +65,29 @@ impl AppState {
         let sessions = SessionStore::new(StoreLimits {
             max_sessions: config.limits.max_sessions,
             max_session_bytes: config.limits.max_session_bytes,
+            max_labels: config.limits.max_labels,
+            max_label_bytes: config.limits.max_label_bytes,
         })
         .with_history_len(config.limits.history_len);
         let metrics = Arc::new(Metrics::new(config.metrics.per_session));
         let certificates = JobQueue::new(config.certify.workers, config.certify.queue_capacity)
-            .with_keep_finished(config.certify.keep_finished);
+            .with_keep_finished(config.certify.keep_finished)
+            .with_limits(Limits {
+                max_solves: config.certify.max_solves,
+                max_work: config.certify.max_work,
+                max_bytes: config.certify.max_job_bytes,
+            });
         certificates.set_observer(metrics.clone());
         AppState {
             metrics,
             sessions: Arc::new(sessions),
             certificates: Arc::new(certificates),
+            auth: Arc::new(Authenticator::new(&config.auth)),
+            metrics_render: Arc::default(),
+            request_limits: Arc::new(RequestLimits::new(
+                config.limits.max_concurrent_requests,
+                Duration::from_millis(config.server.request_timeout_ms),
+            )),
             shutdown: Shutdown::default(),
             config: Arc::new(config),
         }
@@ -86,6 +109,9 @@ pub fn router(state: AppState) -> Router {
         .merge(api::sessions::router())
         .merge(api::certificates::router())
         .split_for_parts();
+    let mut openapi = openapi;
+    api::auth::document(&mut openapi);
+    api::limits::document(&mut openapi);
     let openapi = Arc::new(openapi);
     let body_limit = state.config.limits.max_body_bytes;
     routes
@@ -99,6 +125,17 @@ pub fn router(state: AppState) -> Router {
         .fallback(|uri: axum::http::Uri| async move {
             api::ApiError::not_found(format!("no route for `{}`", uri.path()))
         })
+        // Innermost first: the per-request bounds, then auth (an unauthenticated request takes
+        // no concurrency permit), both inside the metrics layer so their 401/408/503 answers
+        // are counted under their route like any other.
+        .layer(middleware::from_fn_with_state(
+            state.request_limits.clone(),
+            request_limits,
+        ))
+        .layer(middleware::from_fn_with_state(
+            state.auth.clone(),
+            authenticate,
+        ))
         .layer(middleware::from_fn_with_state(
             state.metrics.clone(),
             track_http,
@@ -160,6 +197,10 @@ pub struct Application {
 impl Application {
     /// Bind the configured address (port 0 picks a free one) and build the router.
     pub async fn build(config: Config) -> std::io::Result<Application> {
+        // `Config::load` validates too; a config built in code (tests, embedders) is checked here.
+        config
+            .validate()
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e.to_string()))?;
         // faer's rayon pool and tokio share the cores: one setting for the whole process.
         faer::set_global_parallelism(match config.certify.faer_threads {
             0 | 1 => faer::Par::Seq,
@@ -201,14 +242,58 @@ impl Application {
         self,
         signal: impl Future<Output = ()> + Send + 'static,
     ) -> std::io::Result<()> {
-        tracing::info!(addr = %self.local_addr(), "htsched listening");
+        let addr = self.local_addr();
+        tracing::info!(%addr, "htsched listening");
+        match auth_notice(&self.state.config, addr) {
+            AuthNotice::Warn(message) => tracing::warn!(%addr, "{message}"),
+            AuthNotice::Info(message) => tracing::info!(%addr, "{message}"),
+        }
         let shutdown = self.state.shutdown.clone();
-        axum::serve(self.listener, self.router)
-            .with_graceful_shutdown(async move {
-                signal.await;
-                shutdown.trigger();
-            })
-            .await
+        let certificates = self.state.certificates.clone();
+        let config = &self.state.config;
+        let limits = ConnectionLimits {
+            max_connections: config.limits.max_connections,
+            header_read_timeout: Duration::from_millis(config.server.header_read_timeout_ms),
+            grace: Duration::from_millis(config.server.shutdown_grace_ms),
+        };
+        crate::server::serve(self.listener, self.router, limits, async move {
+            signal.await;
+            shutdown.trigger();
+            // Running certificates stop at their next checkpoint (well within a second),
+            // so `?wait=true` requests answer and the drain is not held up by a job.
+            certificates.shutdown();
+        })
+        .await
+    }
+}
+
+/// What the startup log says about authentication.
+#[derive(Debug, PartialEq)]
+pub enum AuthNotice {
+    Info(String),
+    Warn(String),
+}
+
+/// A warning when auth is off on an address other than loopback: anyone who reaches the port
+/// can then read, change and delete every session and certificate.
+pub fn auth_notice(config: &Config, addr: SocketAddr) -> AuthNotice {
+    let auth = &config.auth;
+    if auth.enabled {
+        AuthNotice::Info(format!(
+            "authentication on: {} tenant(s); /metrics is {}",
+            auth.tenants.len(),
+            match auth.metrics {
+                crate::config::MetricsAccess::Open => "open",
+                crate::config::MetricsAccess::Token => "token-protected",
+            }
+        ))
+    } else if addr.ip().is_loopback() {
+        AuthNotice::Info("authentication off (listening on loopback only)".into())
+    } else {
+        AuthNotice::Warn(
+            "authentication is OFF on a non-loopback address: anyone who reaches this port can              list, read, change and delete every session and certificate; set [auth] enabled =              true with tenants (README, \"Authentication\"), or bind to 127.0.0.1"
+                .into(),
+        )
     }
 }
 
@@ -232,4 +317,36 @@ async fn shutdown_signal() {
         () = terminate => {},
     }
     tracing::info!("shutdown signal received; draining in-flight requests");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_startup_log_warns_when_auth_is_off_on_a_non_loopback_address() {
+        let mut config = Config::default();
+        let addr = |s: &str| s.parse::<SocketAddr>().unwrap();
+        assert!(matches!(
+            auth_notice(&config, addr("0.0.0.0:8080")),
+            AuthNotice::Warn(m) if m.contains("OFF")
+        ));
+        assert!(matches!(
+            auth_notice(&config, addr("[::]:8080")),
+            AuthNotice::Warn(_)
+        ));
+        assert!(matches!(
+            auth_notice(&config, addr("127.0.0.1:8080")),
+            AuthNotice::Info(_)
+        ));
+        assert!(matches!(
+            auth_notice(&config, addr("[::1]:8080")),
+            AuthNotice::Info(_)
+        ));
+        config.auth.enabled = true;
+        assert!(matches!(
+            auth_notice(&config, addr("0.0.0.0:8080")),
+            AuthNotice::Info(m) if m.contains("authentication on")
+        ));
+    }
 }

@@ -50,6 +50,11 @@ impl ApiError {
         Self::new(StatusCode::NOT_FOUND, "not_found", message)
     }
 
+    /// 401: no token, or one that names no tenant (answered with `WWW-Authenticate: Bearer`).
+    pub fn unauthorized(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::UNAUTHORIZED, "unauthorized", message)
+    }
+
     pub fn bad_request(message: impl Into<String>) -> Self {
         Self::new(StatusCode::BAD_REQUEST, "bad_request", message)
     }
@@ -73,7 +78,23 @@ impl IntoResponse for ApiError {
                 field: self.field.as_deref(),
             },
         };
-        (self.status, axum::Json(body)).into_response()
+        let mut response = (self.status, axum::Json(body)).into_response();
+        if matches!(
+            self.status,
+            StatusCode::TOO_MANY_REQUESTS | StatusCode::SERVICE_UNAVAILABLE
+        ) {
+            response
+                .headers_mut()
+                .insert(axum::http::header::RETRY_AFTER, retry_after());
+        }
+        if self.status == StatusCode::UNAUTHORIZED {
+            // RFC 6750 §3: a 401 names the scheme it expects.
+            response.headers_mut().insert(
+                axum::http::header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer realm=\"htsched\""),
+            );
+        }
+        response
     }
 }
 
@@ -116,6 +137,10 @@ impl From<CertifyError> for ApiError {
             CertifyError::Unsupported { .. } => {
                 ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "unsupported", message)
             }
+            CertifyError::OverLimit { field, .. } => {
+                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "over_limit", message)
+                    .with_field(field)
+            }
             CertifyError::Numerical { .. } => ApiError::internal(message),
             CertifyError::Cancelled => ApiError::new(StatusCode::CONFLICT, "cancelled", message),
         }
@@ -148,6 +173,14 @@ impl From<JsonRejection> for ApiError {
             other => ApiError::new(other.status(), "bad_request", other.body_text()),
         }
     }
+}
+
+/// The pause every 429 and 503 asks for, in seconds: the caps behind them (sessions, the
+/// certificate pool, concurrent requests, a server stopping) free within about that long.
+pub const RETRY_AFTER_SECONDS: u64 = 1;
+
+pub fn retry_after() -> axum::http::HeaderValue {
+    axum::http::HeaderValue::from(RETRY_AFTER_SECONDS)
 }
 
 /// Result alias for handlers.

@@ -11,6 +11,7 @@
 //! - every accepted batch and snapshot is recorded in the metrics.
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use axum::body::Body;
 use axum::extract::{Path, Request, State};
@@ -20,6 +21,7 @@ use futures::StreamExt;
 use serde::Serialize;
 use serde_json::Value;
 
+use crate::api::auth::Sessions;
 use crate::api::sessions::{body_kind, from_value, parse_json, read_body, BodyKind};
 use crate::api::{ApiError, Json};
 use crate::online::{
@@ -52,10 +54,11 @@ const BLOCKING_THRESHOLD_BYTES: usize = 16 * 1024;
     ))]
 pub async fn post_transitions(
     State(state): State<AppState>,
+    sessions: Sessions,
     Path(id): Path<String>,
     request: Request,
 ) -> Result<Response, ApiError> {
-    let handle = state.sessions.get(&id)?;
+    let handle = sessions.get(&id)?;
     match body_kind(&request, true)? {
         BodyKind::Json => {
             let bytes = read_body(request).await?;
@@ -70,10 +73,10 @@ pub async fn post_transitions(
                 let batch: TransitionBatch = parse_json(&bytes)?;
                 handle.ingest(batch)?
             };
-            record(&state, &id, &outcome);
+            record(&state, &sessions, &id, &outcome);
             Ok(Json(outcome).into_response())
         }
-        BodyKind::Ndjson => Ok(ingest_ndjson(state, handle, request.into_body()).await),
+        BodyKind::Ndjson => Ok(ingest_ndjson(state, sessions, handle, request.into_body()).await),
     }
 }
 
@@ -87,9 +90,10 @@ async fn run_blocking<T: Send + 'static>(
         .map_err(ApiError::internal)?
 }
 
-fn record(state: &AppState, id: &str, outcome: &IngestOutcome) {
+fn record(state: &AppState, sessions: &Sessions, id: &str, outcome: &IngestOutcome) {
+    let series = sessions.series(id);
     state.metrics.record_ingest(
-        id,
+        &series,
         outcome.accepted,
         outcome.updates,
         outcome.holds,
@@ -97,8 +101,8 @@ fn record(state: &AppState, id: &str, outcome: &IngestOutcome) {
         &outcome.schedule,
     );
     // A DELETE that raced this request must not leave series behind.
-    if state.sessions.get(id).is_err() {
-        state.metrics.remove_session(id);
+    if sessions.get(id).is_err() {
+        state.metrics.remove_session(&series);
     }
 }
 
@@ -145,8 +149,17 @@ struct NdjsonProgress {
 }
 
 /// Read `body` incrementally, apply each line as it completes, stop at the first bad one.
-async fn ingest_ndjson(state: AppState, handle: Arc<SessionHandle>, body: Body) -> Response {
+async fn ingest_ndjson(
+    state: AppState,
+    sessions: Sessions,
+    handle: Arc<SessionHandle>,
+    body: Body,
+) -> Response {
     let limit = state.config.limits.max_body_bytes;
+    // A stream may live for hours, but not stall: each line must complete within the idle
+    // timeout of the one before it (or of the stream's start), however the bytes trickle in.
+    let idle = Duration::from_millis(state.config.server.ndjson_idle_timeout_ms);
+    let mut deadline = tokio::time::Instant::now() + idle;
     let mut stream = body.into_data_stream();
     let mut buffer: Vec<u8> = Vec::new();
     let mut line_no: u64 = 0;
@@ -173,11 +186,35 @@ async fn ingest_ndjson(state: AppState, handle: Arc<SessionHandle>, body: Body) 
                 applied_transitions: progress.accepted,
             },
         };
-        (error.status, axum::Json(body)).into_response()
+        let mut response = (error.status, axum::Json(body)).into_response();
+        if error.status == StatusCode::SERVICE_UNAVAILABLE {
+            response.headers_mut().insert(
+                axum::http::header::RETRY_AFTER,
+                crate::api::error::retry_after(),
+            );
+        }
+        response
     };
     loop {
         let next = tokio::select! {
             next = stream.next() => next,
+            () = tokio::time::sleep_until(deadline) => {
+                let error = ApiError::new(
+                    StatusCode::REQUEST_TIMEOUT,
+                    "idle_timeout",
+                    format!(
+                        "no complete line for {} ms (`server.ndjson_idle_timeout_ms`); resend the \
+                         rest of the stream",
+                        idle.as_millis()
+                    ),
+                );
+                let mut response = fail(error, line_no + 1, &progress);
+                response.headers_mut().insert(
+                    axum::http::header::CONNECTION,
+                    axum::http::HeaderValue::from_static("close"),
+                );
+                return response;
+            }
             () = state.shutdown.wait() => {
                 let error = ApiError::new(
                     StatusCode::SERVICE_UNAVAILABLE,
@@ -210,9 +247,10 @@ async fn ingest_ndjson(state: AppState, handle: Arc<SessionHandle>, body: Body) 
             if line.len() > limit {
                 return fail(line_too_long(limit), line_no, &progress);
             }
-            if let Err(error) = apply_line(&state, &handle, line, &mut progress).await {
+            if let Err(error) = apply_line(&state, &sessions, &handle, line, &mut progress).await {
                 return fail(error, line_no, &progress);
             }
+            deadline = tokio::time::Instant::now() + idle;
             start = end + 1;
             search = start;
         }
@@ -223,7 +261,7 @@ async fn ingest_ndjson(state: AppState, handle: Arc<SessionHandle>, body: Body) 
     }
     if !buffer.is_empty() {
         line_no += 1;
-        if let Err(error) = apply_line(&state, &handle, &buffer, &mut progress).await {
+        if let Err(error) = apply_line(&state, &sessions, &handle, &buffer, &mut progress).await {
             return fail(error, line_no, &progress);
         }
     }
@@ -254,6 +292,7 @@ fn line_too_long(limit: usize) -> ApiError {
 /// Parse one NDJSON line (a batch, or one transition) and apply it. Blank lines are skipped.
 async fn apply_line(
     state: &AppState,
+    sessions: &Sessions,
     handle: &Arc<SessionHandle>,
     line: &[u8],
     progress: &mut NdjsonProgress,
@@ -269,7 +308,7 @@ async fn apply_line(
     } else {
         handle.ingest(line_batch(line)?)?
     };
-    record(state, handle.id(), &outcome);
+    record(state, sessions, handle.id(), &outcome);
     progress.accepted += outcome.accepted;
     progress.ticks += outcome.ticks;
     progress.updates += outcome.updates;
@@ -322,10 +361,11 @@ pub(crate) fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
     ))]
 pub async fn post_q_snapshot(
     State(state): State<AppState>,
+    sessions: Sessions,
     Path(id): Path<String>,
     request: Request,
 ) -> Result<Json<SnapshotOutcome>, ApiError> {
-    let handle = state.sessions.get(&id)?;
+    let handle = sessions.get(&id)?;
     body_kind(&request, false)?;
     let bytes = read_body(request).await?;
     let snapshot: QSnapshot = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
@@ -334,9 +374,10 @@ pub async fn post_q_snapshot(
         parse_json(&bytes)?
     };
     let outcome = handle.q_snapshot(snapshot)?;
-    state.metrics.record_schedule(&id, &outcome.schedule);
-    if state.sessions.get(&id).is_err() {
-        state.metrics.remove_session(&id);
+    let series = sessions.series(&id);
+    state.metrics.record_schedule(&series, &outcome.schedule);
+    if sessions.get(&id).is_err() {
+        state.metrics.remove_session(&series);
     }
     Ok(Json(outcome))
 }

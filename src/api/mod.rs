@@ -2,10 +2,12 @@
 //! Every error leaves through [`error::ApiError`], so the body is always
 //! `{"error": {"code", "message", "field"?}}`.
 
+pub mod auth;
 pub mod certificates;
 pub mod error;
 pub mod extract;
 pub mod ingest;
+pub mod limits;
 pub mod ops;
 pub mod schedule;
 pub mod sessions;

@@ -5,10 +5,16 @@
 //!   memory and CPU stay bounded whatever clients send;
 //! - a job moves `queued → running → done | failed`, never back; progress only grows;
 //! - at most `keep_finished` finished jobs are kept (the oldest finished one is dropped first);
-//! - `delete` of a queued job frees its slot at once; a running job cannot be interrupted (the
-//!   engine has no cancellation point), so it is forgotten at once (later `get`s say unknown)
-//!   while its worker finishes and discards the result. Until then it still counts as in
-//!   flight: it still holds a core.
+//! - `delete` of a queued job frees its slot at once; a running job is forgotten at once (later
+//!   `get`s say unknown) and asked to stop: the engine checks inside its loops and stops within
+//!   a fraction of a second (one factorisation and one batched product at most). Until then it
+//!   still counts as in flight: it still holds a core;
+//! - every job runs held to the pool's [`Limits`] (solves, work, memory); the API checks the
+//!   estimate before it submits, the engine enforces the solves while it runs;
+//! - every job has an owner (a tenant's name, `""` without tenancy): the `*_as` methods see only
+//!   the owner's jobs, so another owner's id is as unknown as one never submitted;
+//! - [`JobQueue::shutdown`] (and dropping the pool) drops the queued jobs and stops the running
+//!   ones the same way, so a server stops within about a second whatever it was computing.
 //!
 //! `new` only allocates: threads start on the first `submit`, so building the pool at start-up
 //! cannot fail. Dropping the pool stops the workers after their current job. Nothing here knows
@@ -24,7 +30,7 @@ use serde::Serialize;
 use tokio::sync::oneshot;
 
 use super::report::ReportOptions;
-use super::{Certificate, CertifyError, PathInput, Progress};
+use super::{Certificate, CertifyError, Limits, PathInput, Progress};
 
 /// Finished jobs kept when nobody says otherwise (the config's default `keep_finished`).
 pub const DEFAULT_KEEP_FINISHED: usize = 256;
@@ -82,7 +88,8 @@ impl JobOutcome {
 /// Why a job failed, kept as data (the engine's error is not `Clone`).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct JobFailure {
-    /// `invalid_input`, `unsupported`, `numerical` or `internal` (the engine panicked).
+    /// `invalid_input`, `unsupported`, `over_limit`, `numerical`, `cancelled` or `internal`
+    /// (the engine panicked).
     pub code: &'static str,
     pub message: String,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -107,6 +114,11 @@ impl From<CertifyError> for JobFailure {
                 code: "numerical",
                 message,
                 field: None,
+            },
+            CertifyError::OverLimit { field, .. } => JobFailure {
+                code: "over_limit",
+                message,
+                field: Some(field),
             },
             CertifyError::Cancelled => JobFailure {
                 code: "cancelled",
@@ -142,6 +154,8 @@ pub enum JobError {
          retry when one has finished"
     )]
     QueueFull { capacity: usize, in_flight: usize },
+    #[error("the server is shutting down and takes no new certificate jobs")]
+    ShuttingDown,
     #[error("could not start a certificate worker thread: {message}")]
     WorkerSpawn { message: String },
 }
@@ -160,6 +174,8 @@ pub struct JobQueue {
     pub workers: usize,
     /// Jobs queued or running at most (at least 1).
     pub capacity: usize,
+    /// What every job is held to.
+    limits: Limits,
     shared: Arc<Shared>,
 }
 
@@ -190,6 +206,7 @@ impl State {
 }
 
 struct Job {
+    owner: String,
     status: JobStatus,
     progress: Arc<AtomicProgress>,
     submitted_ms: u64,
@@ -276,6 +293,7 @@ impl JobQueue {
         JobQueue {
             workers: workers.max(1),
             capacity: capacity.max(1),
+            limits: Limits::UNLIMITED,
             shared: Arc::new(Shared {
                 state: Mutex::new(State::default()),
                 work: Condvar::new(),
@@ -283,6 +301,16 @@ impl JobQueue {
                 observer: OnceLock::new(),
             }),
         }
+    }
+
+    /// Hold every job submitted with [`JobQueue::submit`] to `limits` (default: unlimited).
+    pub fn with_limits(mut self, limits: Limits) -> Self {
+        self.limits = limits;
+        self
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.limits
     }
 
     /// Builder form of [`JobQueue::set_keep_finished`].
@@ -310,9 +338,16 @@ impl JobQueue {
     /// Queue the certificate of `input` (validate it first: the job reports the engine's error
     /// as a failure, not as a refusal).
     pub fn submit(&self, input: PathInput) -> Result<JobSnapshot, JobError> {
+        self.submit_as("", input)
+    }
+
+    /// [`JobQueue::submit`] for `owner`.
+    pub fn submit_as(&self, owner: &str, input: PathInput) -> Result<JobSnapshot, JobError> {
         let report = ReportOptions::from_input(&input);
-        self.submit_task_with(
-            Box::new(move |progress| super::certify(&input, progress)),
+        let limits = self.limits;
+        self.submit_owned(
+            owner,
+            Box::new(move |progress| super::certify_within(&input, progress, &limits)),
             report,
         )
     }
@@ -328,8 +363,20 @@ impl JobQueue {
         task: Task,
         report: ReportOptions,
     ) -> Result<JobSnapshot, JobError> {
+        self.submit_owned("", task, report)
+    }
+
+    fn submit_owned(
+        &self,
+        owner: &str,
+        task: Task,
+        report: ReportOptions,
+    ) -> Result<JobSnapshot, JobError> {
         let (snapshot, in_flight) = {
             let mut state = self.lock();
+            if state.shutdown {
+                return Err(JobError::ShuttingDown);
+            }
             let in_flight = state.in_flight();
             if in_flight >= self.capacity {
                 drop(state);
@@ -342,6 +389,7 @@ impl JobQueue {
             self.start_workers(&mut state)?;
             let id = uuid::Uuid::new_v4().to_string();
             let job = Job {
+                owner: owner.to_owned(),
                 status: JobStatus::Queued,
                 progress: Arc::new(AtomicProgress::new()),
                 submitted_ms: now_ms(),
@@ -371,12 +419,39 @@ impl JobQueue {
         state.jobs.get(id).map(|job| job.snapshot(id))
     }
 
+    /// [`JobQueue::get`] of `owner`'s job only.
+    pub fn get_as(&self, owner: &str, id: &str) -> Option<JobSnapshot> {
+        let state = self.lock();
+        state
+            .jobs
+            .get(id)
+            .filter(|job| job.owner == owner)
+            .map(|job| job.snapshot(id))
+    }
+
+    /// [`JobQueue::delete`] of `owner`'s job only (false for another owner's).
+    pub fn delete_as(&self, owner: &str, id: &str) -> bool {
+        self.delete_if(id, |job| job.owner == owner)
+    }
+
+    /// [`JobQueue::subscribe`] to `owner`'s job only.
+    pub fn subscribe_as(&self, owner: &str, id: &str) -> Option<oneshot::Receiver<JobSnapshot>> {
+        self.subscribe_if(id, |job| job.owner == owner)
+    }
+
     /// Forget a job. A queued one never runs; a running one is asked to stop, and its worker
     /// frees at the engine's next checkpoint (a fraction of a second on the benchmark paths).
     /// Returns false if the job was unknown.
     pub fn delete(&self, id: &str) -> bool {
+        self.delete_if(id, |_| true)
+    }
+
+    fn delete_if(&self, id: &str, allowed: impl FnOnce(&Job) -> bool) -> bool {
         let (removed, in_flight) = {
             let mut state = self.lock();
+            if !state.jobs.get(id).is_some_and(allowed) {
+                return false;
+            }
             let Some(job) = state.jobs.remove(id) else {
                 return false;
             };
@@ -400,8 +475,16 @@ impl JobQueue {
     /// A channel that yields the job's snapshot once it is finished (at once if it already
     /// is). `None` if the job is unknown. Works from async code without blocking a thread.
     pub fn subscribe(&self, id: &str) -> Option<oneshot::Receiver<JobSnapshot>> {
+        self.subscribe_if(id, |_| true)
+    }
+
+    fn subscribe_if(
+        &self,
+        id: &str,
+        allowed: impl FnOnce(&Job) -> bool,
+    ) -> Option<oneshot::Receiver<JobSnapshot>> {
         let mut state = self.lock();
-        let job = state.jobs.get_mut(id)?;
+        let job = state.jobs.get_mut(id).filter(|job| allowed(job))?;
         let (tx, rx) = oneshot::channel();
         if job.status.is_finished() {
             let _ = tx.send(job.snapshot(id));
@@ -456,22 +539,46 @@ impl JobQueue {
     }
 }
 
+impl JobQueue {
+    /// Stop: queued jobs are dropped (their waiters see the channel close), running ones are
+    /// asked to stop and end at the engine's next checkpoint; the workers exit once idle and
+    /// `submit` refuses from now on. Called when the server shuts down, and on drop.
+    pub fn shutdown(&self) {
+        let (dropped, running, in_flight) = {
+            let mut state = self.lock();
+            state.shutdown = true;
+            let queued = std::mem::take(&mut state.queue);
+            let dropped: Vec<Job> = queued
+                .iter()
+                .filter_map(|id| state.jobs.remove(id))
+                .collect();
+            let mut running = 0;
+            for job in state.jobs.values() {
+                if job.status == JobStatus::Running {
+                    job.progress.cancel();
+                    running += 1;
+                }
+            }
+            (dropped, running, state.in_flight())
+        };
+        self.shared.work.notify_all();
+        if !dropped.is_empty() || running > 0 {
+            tracing::info!(
+                dropped = dropped.len(),
+                running,
+                "certificate pool stopping: queued jobs dropped, running ones cancelled"
+            );
+        }
+        for _ in &dropped {
+            self.notify_outcome(JobOutcome::Cancelled, None);
+        }
+        self.notify_in_flight(in_flight);
+    }
+}
+
 impl Drop for JobQueue {
     fn drop(&mut self) {
-        let mut state = self.lock();
-        state.shutdown = true;
-        // Queued jobs will never run; dropping them closes their waiters' channels. Running
-        // ones are asked to stop.
-        for id in std::mem::take(&mut state.queue) {
-            state.jobs.remove(&id);
-        }
-        for job in state.jobs.values() {
-            if job.status == JobStatus::Running {
-                job.progress.cancel();
-            }
-        }
-        drop(state);
-        self.shared.work.notify_all();
+        self.shutdown();
     }
 }
 
@@ -830,6 +937,26 @@ mod tests {
         }
         let whole = crate::certify::certify(&path, &crate::certify::NoProgress);
         assert!(whole.is_ok());
+    }
+
+    #[test]
+    fn an_owner_sees_and_deletes_only_its_own_jobs() {
+        let queue = JobQueue::new(1, 4);
+        let input = crate::certify::ring_example(crate::certify::RingRegime::Kink, 4, 3).unwrap();
+        let job = queue.submit_as("team-a", input).unwrap();
+        assert!(queue.get_as("team-a", &job.id).is_some());
+        assert!(queue.get_as("team-b", &job.id).is_none());
+        assert!(queue.get_as("", &job.id).is_none());
+        assert!(queue.subscribe_as("team-b", &job.id).is_none());
+        assert!(!queue.delete_as("team-b", &job.id));
+        let done = queue
+            .subscribe_as("team-a", &job.id)
+            .unwrap()
+            .blocking_recv()
+            .unwrap();
+        assert_eq!(done.status, JobStatus::Done);
+        assert!(queue.delete_as("team-a", &job.id));
+        assert!(queue.get(&job.id).is_none());
     }
 
     #[test]

@@ -4,8 +4,11 @@
 #[path = "../common/mod.rs"]
 mod common;
 
+mod auth;
+mod certificate_limits;
 mod helpers;
 mod ingest;
+mod limits;
 mod proto;
 mod proxies;
 mod sessions;
