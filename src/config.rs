@@ -74,6 +74,9 @@ pub struct LimitsConfig {
     /// Requests handled at once at most; one more answers 503 `overloaded` with Retry-After
     /// (`/healthz` and `/readyz` are exempt).
     pub max_concurrent_requests: usize,
+    /// A session with no accepted request (create, batch, snapshot) for this long is deleted
+    /// (counted in `htsched_sessions_expired_total`); 0 keeps sessions until deleted.
+    pub session_ttl_ms: u64,
 }
 
 impl Default for LimitsConfig {
@@ -87,6 +90,7 @@ impl Default for LimitsConfig {
             max_label_bytes: crate::online::DEFAULT_MAX_LABEL_BYTES,
             max_connections: 1024,
             max_concurrent_requests: 512,
+            session_ttl_ms: 0,
         }
     }
 }

@@ -31,6 +31,8 @@ pub struct Metrics {
     pub certificate_queue_depth: IntGauge,
     /// Transitions ingested over all sessions (kept even with per-session series off).
     pub transitions_all_total: IntCounter,
+    /// Sessions deleted by `limits.session_ttl_ms`.
+    pub sessions_expired_total: IntCounter,
 }
 
 /// The `(proxy, stage)` label pairs of the per-session `proxy` gauge.
@@ -149,6 +151,10 @@ impl Metrics {
             transitions_all_total: reg!(IntCounter::with_opts(opts(
                 "transitions_all_total",
                 "Transitions accepted over all sessions."
+            ))),
+            sessions_expired_total: reg!(IntCounter::with_opts(opts(
+                "sessions_expired_total",
+                "Sessions deleted after limits.session_ttl_ms without an accepted request."
             ))),
             registry,
         }

@@ -251,6 +251,9 @@ impl Application {
         let shutdown = self.state.shutdown.clone();
         let certificates = self.state.certificates.clone();
         let config = &self.state.config;
+        if config.limits.session_ttl_ms > 0 {
+            tokio::spawn(expire_idle_sessions(self.state.clone()));
+        }
         let limits = ConnectionLimits {
             max_connections: config.limits.max_connections,
             header_read_timeout: Duration::from_millis(config.server.header_read_timeout_ms),
@@ -264,6 +267,38 @@ impl Application {
             certificates.shutdown();
         })
         .await
+    }
+}
+
+/// Delete the sessions idle past `limits.session_ttl_ms`, sweeping a few times per TTL (at
+/// most every minute), until the server stops.
+async fn expire_idle_sessions(state: AppState) {
+    let ttl = state.config.limits.session_ttl_ms;
+    let every = Duration::from_millis((ttl / 4).clamp(50, 60_000));
+    let mut ticks = tokio::time::interval(every);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = ticks.tick() => {}
+            () = state.shutdown.wait() => return,
+        }
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as u64);
+        let expired = state.sessions.expire_idle(now, ttl);
+        for (tenant, id) in &expired {
+            state
+                .metrics
+                .remove_session(&api::auth::series_label(tenant, id));
+            state.metrics.sessions_expired_total.inc();
+        }
+        if !expired.is_empty() {
+            tracing::info!(
+                sessions = expired.len(),
+                ttl_ms = ttl,
+                "idle sessions expired"
+            );
+        }
     }
 }
 

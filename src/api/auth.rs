@@ -54,11 +54,7 @@ impl Tenant {
     /// The `session` label of a session's metric series: its id for the anonymous tenant,
     /// `tenant/id` otherwise (ids and tenant names have no `/`, so the two cannot collide).
     pub fn series<'a>(&self, id: &'a str) -> Cow<'a, str> {
-        if self.name.is_empty() {
-            Cow::Borrowed(id)
-        } else {
-            Cow::Owned(format!("{}/{id}", self.name))
-        }
+        series_label(&self.name, id)
     }
 
     /// Whether a series labelled `session` belongs to this tenant (see [`Tenant::series`]).
@@ -67,6 +63,15 @@ impl Tenant {
             || session
                 .strip_prefix(&*self.name)
                 .is_some_and(|rest| rest.starts_with('/'))
+    }
+}
+
+/// The `session` label of session `id` of `tenant` (see [`Tenant::series`]).
+pub fn series_label<'a>(tenant: &str, id: &'a str) -> Cow<'a, str> {
+    if tenant.is_empty() {
+        Cow::Borrowed(id)
+    } else {
+        Cow::Owned(format!("{tenant}/{id}"))
     }
 }
 

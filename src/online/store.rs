@@ -225,6 +225,29 @@ impl SessionStore {
         Ok(())
     }
 
+    /// Remove every session whose last accepted request is more than `ttl_ms` before `now_ms`;
+    /// returns the `(tenant, id)` of each one removed. Sessions in use by a request right now
+    /// are kept for the next sweep: only the map lock is taken, a session's own lock is tried.
+    pub fn expire_idle(&self, now_ms: u64, ttl_ms: u64) -> Vec<(String, String)> {
+        let idle = |handle: &SessionHandle| match handle.state.try_lock() {
+            Ok(session) => session.last_activity_ms.saturating_add(ttl_ms) < now_ms,
+            Err(_) => false,
+        };
+        let mut expired = Vec::new();
+        let mut map = self.map_write();
+        for (tenant, own) in map.iter_mut() {
+            own.retain(|id, handle| {
+                let keep = !idle(handle);
+                if !keep {
+                    expired.push((tenant.clone(), id.clone()));
+                }
+                keep
+            });
+        }
+        map.retain(|_, own| !own.is_empty());
+        expired
+    }
+
     /// Live sessions over every tenant.
     pub fn len(&self) -> usize {
         self.map_read().values().map(HashMap::len).sum()
@@ -469,6 +492,26 @@ mod tests {
             .memory_bytes;
         assert!(labelled >= bare + 4 * 32, "{bare} → {labelled}");
         assert!(store.len() == 2);
+    }
+
+    #[test]
+    fn idle_sessions_expire_and_active_ones_stay() {
+        let store = store(10);
+        let a = store.namespace("team-a");
+        let body = |id: &str| serde_json::from_value(json!({"id": id})).unwrap();
+        let old = a.create(body("old")).unwrap();
+        a.create(body("fresh")).unwrap();
+        store.namespace("").create(body("other")).unwrap();
+        let now = crate::online::session::now_ms();
+        old.with_session(|s| s.last_activity_ms = now - 10_000);
+        assert!(store.expire_idle(now, 60_000).is_empty());
+        assert_eq!(
+            store.expire_idle(now, 5_000),
+            vec![("team-a".to_owned(), "old".to_owned())]
+        );
+        assert!(a.get("old").is_err());
+        assert!(a.get("fresh").is_ok());
+        assert_eq!(store.len(), 2);
     }
 
     #[test]

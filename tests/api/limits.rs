@@ -460,3 +460,46 @@ async fn concurrent_scrapes_share_a_rendering_and_a_later_scrape_sees_what_came_
     assert_eq!(response.status(), 204);
     assert!(!scrape().await.contains(r#"session="late""#));
 }
+
+#[tokio::test]
+async fn idle_sessions_expire_after_the_ttl_and_are_counted_while_active_ones_stay() {
+    let app = spawn_app_with(|c| c.limits.session_ttl_ms = 400).await;
+    for id in ["idle", "active"] {
+        let (status, _) = app.post_json("/v1/sessions", &json!({"id": id})).await;
+        assert_eq!(status, 201);
+    }
+    // keep one session busy for 1.2 s (three TTLs) while the other says nothing
+    let started = Instant::now();
+    let mut t = 0;
+    while started.elapsed() < Duration::from_millis(1200) {
+        t += 1;
+        let batch = batch_json(&cycle_stream(4, t, |_| 0.0)[t as usize - 1..]);
+        let (status, body) = app
+            .post_json("/v1/sessions/active/transitions", &batch)
+            .await;
+        assert_eq!(status, 200, "{body}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let (status, _) = app.get_json("/v1/sessions/idle").await;
+    assert_eq!(status, 404, "the idle session expired");
+    let (status, _) = app.get_json("/v1/sessions/active").await;
+    assert_eq!(status, 200, "the active one stays");
+    let metrics = app
+        .client
+        .get(app.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("htsched_sessions_expired_total 1"),
+        "{metrics}"
+    );
+    assert!(
+        !metrics.contains(r#"session="idle""#),
+        "its series are gone"
+    );
+    assert!(metrics.contains(r#"session="active""#));
+}
