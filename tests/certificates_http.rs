@@ -36,48 +36,9 @@ fn small_path() -> Value {
     })
 }
 
-/// A dense path of `s` states, 3 actions and `k` knots with pseudo-random (seeded, reproducible)
-/// rewards and stochastic rows: a workload whose size the tests choose.
-fn dense_path(s: usize, k: usize, options: Value) -> Value {
-    let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
-    let mut uniform = move || {
-        // xorshift64*: enough for test data, no dependency.
-        state ^= state >> 12;
-        state ^= state << 25;
-        state ^= state >> 27;
-        (state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    };
-    let knots: Vec<Value> = (0..k)
-        .map(|i| {
-            let rewards: Vec<Vec<f64>> = (0..s)
-                .map(|_| (0..3).map(|_| uniform()).collect())
-                .collect();
-            let transitions: Vec<Vec<Vec<f64>>> = (0..s)
-                .map(|_| {
-                    (0..3)
-                        .map(|_| {
-                            let row: Vec<f64> = (0..s).map(|_| 0.05 + uniform()).collect();
-                            let total: f64 = row.iter().sum();
-                            row.iter().map(|p| p / total).collect()
-                        })
-                        .collect()
-                })
-                .collect();
-            json!({"tau": i as f64, "rewards": rewards, "transitions": transitions})
-        })
-        .collect();
-    json!({
-        "gamma": 0.9,
-        "n_states": s,
-        "n_actions": 3,
-        "path": {"kind": "knots", "knots": knots},
-        "options": options,
-    })
-}
-
 /// A path that keeps one worker busy for a noticeable while (about a second or more).
 fn slow_path() -> Value {
-    dense_path(40, 9, json!({"grid": 16, "refine": 32}))
+    common::dense_path(40, 9, json!({"grid": 16, "refine": 32}))
 }
 
 async fn post(app: &common::TestApp, query: &str, body: &Value) -> reqwest::Response {
@@ -245,7 +206,7 @@ async fn wait_true_on_a_large_path_answers_202_without_waiting() {
     .await;
     let slow: Value = post(&app, "", &slow_path()).await.json().await.unwrap();
     // Estimated cost with P = 40·8·1024 points: P·20²·3 + 80000·P + 730·41·20²·3 ≈ 2.7e10 > 2e10.
-    let large = dense_path(20, 41, json!({"grid": 8, "refine": 1024}));
+    let large = common::dense_path(20, 41, json!({"grid": 8, "refine": 1024}));
     let response = post(&app, "?wait=true", &large).await;
     assert_eq!(response.status(), StatusCode::ACCEPTED);
     assert!(response.headers().contains_key("location"));

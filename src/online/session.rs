@@ -497,18 +497,18 @@ impl Session {
             .windows
             .eligible_keys(positions.as_deref(), c.min_samples, t);
         let debiased = c.drift_estimator == crate::online::config::DriftEstimator::Debiased;
+        // Each key's moments once: both the proxies and the tracking signal read them.
+        let stats: Vec<_> = keys.iter().map(|&k| self.windows.key_stats(k)).collect();
         let mut dr = Vec::with_capacity(keys.len());
         let mut dp = Vec::with_capacity(keys.len());
         let mut w = Vec::with_capacity(keys.len());
-        for &k in &keys {
-            let d = self.windows.key_drift(k, debiased);
+        for st in &stats {
+            let d = st.drift(debiased);
             dr.push(d.dr);
             dp.push(d.dp);
             w.push(d.visits);
         }
-        let windows = &self.windows;
-        self.tracker
-            .update(keys.iter().map(|&k| windows.key_stats(k)), &self.config, t);
+        self.tracker.update(&stats, &self.config, t);
         let c = &self.config;
         (
             aggregate(&mut dr, &w, c.key_aggregate, c.key_quantile),

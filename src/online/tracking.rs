@@ -245,15 +245,9 @@ fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
 
 impl Tracker {
     /// Update the signal with tick `step`'s keys and return it.
-    pub fn update(
-        &mut self,
-        keys: impl IntoIterator<Item = KeyStats>,
-        config: &SessionConfig,
-        step: u64,
-    ) -> &DriftSignal {
-        let keys: Vec<KeyStats> = keys.into_iter().collect();
-        let noise = self.noise_ratio(&keys);
-        let r = measure(keys);
+    pub fn update(&mut self, keys: &[KeyStats], config: &SessionConfig, step: u64) -> &DriftSignal {
+        let noise = self.noise_ratio(keys);
+        let r = measure(keys.iter().copied());
         let beta = config.drift_beta;
         let s = &mut self.signal;
         s.keys = r.keys;
@@ -528,16 +522,16 @@ mod tests {
         let c = SessionConfig::resolve(&serde_json::from_str(r#"{"preset":"tracking"}"#).unwrap())
             .unwrap();
         let mut t = Tracker::default();
-        let s = t.update([keyed(1, 1.0), keyed(2, 3.0)], &c, 0);
+        let s = t.update(&[keyed(1, 1.0), keyed(2, 3.0)], &c, 0);
         assert_eq!(s.noise_ratio, Some(1.0));
         assert_eq!(s.noise_multiplier, 1.0);
         // Both variances ×4 (weights 20 each): k = 4; EMA 0.7·1 + 0.3·4 = 1.9, inside the band.
-        let s = t.update([keyed(1, 4.0), keyed(2, 12.0)], &c, 0);
+        let s = t.update(&[keyed(1, 4.0), keyed(2, 12.0)], &c, 0);
         assert!((s.noise_ratio.unwrap() - 4.0).abs() < 1e-12);
         assert!((s.smoothed_noise_ratio - 1.9).abs() < 1e-12);
         assert_eq!(s.noise_multiplier, 1.0);
         // A third key enters with its own reference and counts as unchanged: k = (80+80+20)/(60).
-        let s = t.update([keyed(1, 4.0), keyed(2, 12.0), keyed(3, 1.0)], &c, 0);
+        let s = t.update(&[keyed(1, 4.0), keyed(2, 12.0), keyed(3, 1.0)], &c, 0);
         let k = (20.0 * 4.0 + 20.0 * 12.0 + 20.0) / (20.0 * 1.0 + 20.0 * 3.0 + 20.0);
         let smoothed = 0.7 * 1.9 + 0.3 * k;
         assert!((s.smoothed_noise_ratio - smoothed).abs() < 1e-12);
@@ -545,9 +539,9 @@ mod tests {
         assert_eq!(t.reference.len(), 3);
         // Rewards scaled by 100: the same ratio.
         let mut u = Tracker::default();
-        u.update([keyed(1, 1e4), keyed(2, 3e4)], &c, 0);
+        u.update(&[keyed(1, 1e4), keyed(2, 3e4)], &c, 0);
         assert!(
-            (u.update([keyed(1, 4e4), keyed(2, 12e4)], &c, 0)
+            (u.update(&[keyed(1, 4e4), keyed(2, 12e4)], &c, 0)
                 .noise_ratio
                 .unwrap()
                 - 4.0)
@@ -565,9 +559,9 @@ mod tests {
         assert!((c.eta_min - 0.05).abs() < 1e-15);
         let mut t = Tracker::default();
         // Deterministic rewards at first, noisy later: the largest ratio, η at eta0/2.
-        t.update([keyed(1, 0.0), keyed(2, 0.0)], &c, 0);
+        t.update(&[keyed(1, 0.0), keyed(2, 0.0)], &c, 0);
         for _ in 0..3 {
-            t.update([keyed(1, 0.5), keyed(2, 0.0)], &c, 0);
+            t.update(&[keyed(1, 0.5), keyed(2, 0.0)], &c, 0);
         }
         assert_eq!(t.signal.noise_ratio, Some(MAX_NOISE_RATIO));
         assert!(!t.signal.detected);
@@ -632,9 +626,9 @@ mod tests {
             vmp_o: 0.1,
             ..stats(10.0, 1.0, 1.0, 1.0)
         };
-        t.update([moved()], &held, 500);
+        t.update(&[moved()], &held, 500);
         assert_eq!(t.signal.ratio_reference, None);
-        t.update([moved()], &held, 1000);
+        t.update(&[moved()], &held, 1000);
         assert_eq!(t.signal.ratio_reference, Some(t.signal.smoothed_ratio));
     }
 }

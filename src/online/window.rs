@@ -804,7 +804,14 @@ impl Windows {
 
     /// The drift of one key between the windows (SPEC §1.3, `drift_estimator`).
     pub fn key_drift(&self, k: u32, debiased: bool) -> KeyDrift {
-        let st = self.key_stats(k);
+        self.key_stats(k).drift(debiased)
+    }
+}
+
+impl KeyStats {
+    /// The key's drift between the windows as the `drift_estimator` reads it.
+    pub fn drift(&self, debiased: bool) -> KeyDrift {
+        let st = self;
         let d = st.mean_r - st.mean_o;
         let (dr, dp) = if debiased {
             (

@@ -6,53 +6,19 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
+use crate::common::dense_path;
 use crate::helpers::{spawn_app, spawn_app_with, TestApp};
 
 /// The request of issue 9: two knots of a 2-state, 2-action MDP with `grid = 10000` and
 /// `refine = 1024`, both inside the per-option bounds (10,240,001 evaluation points).
 const HEAVY: &str = r#"{"gamma":0.9,"n_states":2,"n_actions":2,"path":{"kind":"knots","interpolation":"linear","knots":[{"tau":0,"rewards":[[1,0],[0,1]],"transitions":[[[0.9,0.1],[0.1,0.9]],[[0.8,0.2],[0.3,0.7]]]},{"tau":1,"rewards":[[0,1],[1,0]],"transitions":[[[0.9,0.1],[0.1,0.9]],[[0.8,0.2],[0.3,0.7]]]}]},"options":{"grid":10000,"refine":1024}}"#;
 
-/// A dense path of `s` states, 3 actions and 2 knots with seeded pseudo-random rewards and
-/// rows, and the given options.
-fn dense_path(s: usize, options: Value) -> Value {
-    let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
-    let mut uniform = move || {
-        state ^= state >> 12;
-        state ^= state << 25;
-        state ^= state >> 27;
-        (state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    };
-    let knots: Vec<Value> = (0..2)
-        .map(|i| {
-            let rewards: Vec<Vec<f64>> = (0..s)
-                .map(|_| (0..3).map(|_| uniform()).collect())
-                .collect();
-            let transitions: Vec<Vec<Vec<f64>>> = (0..s)
-                .map(|_| {
-                    (0..3)
-                        .map(|_| {
-                            let row: Vec<f64> = (0..s).map(|_| 0.05 + uniform()).collect();
-                            let total: f64 = row.iter().sum();
-                            row.iter().map(|p| p / total).collect()
-                        })
-                        .collect()
-                })
-                .collect();
-            json!({"tau": i as f64, "rewards": rewards, "transitions": transitions})
-        })
-        .collect();
-    json!({
-        "gamma": 0.9, "n_states": s, "n_actions": 3,
-        "path": {"kind": "knots", "knots": knots},
-        "options": options,
-    })
-}
-
 /// A job inside the default limits that keeps the worker busy for many seconds: 2 knots,
 /// S = 100, grid 1000 × refine 200 = 200,001 evaluation points (work 6e7).
 fn long_path() -> Value {
     dense_path(
         100,
+        2,
         json!({"grid": 1000, "refine": 200, "tube_epsilons": [0.1]}),
     )
 }
@@ -114,17 +80,17 @@ async fn each_certificate_limit_is_configurable_and_named_when_exceeded() {
         config.certify.max_solves = 100;
     })
     .await;
-    let small = dense_path(3, json!({"grid": 4, "refine": 4}));
+    let small = dense_path(3, 2, json!({"grid": 4, "refine": 4}));
     let (status, body) = submit(&app, &small).await;
     assert_eq!(status, 202, "a 17-point job fits 100 solves: {body}");
-    let (status, body) = submit(&app, &dense_path(3, json!({"grid": 4, "refine": 64}))).await;
+    let (status, body) = submit(&app, &dense_path(3, 2, json!({"grid": 4, "refine": 64}))).await;
     assert_eq!(status, 422, "{body}");
     assert_eq!(body["error"]["field"], "options.refine", "{body}");
 
     let app = spawn_app_with(|config| config.certify.max_work = 1000).await;
     let (status, body) = submit(&app, &small).await;
     assert_eq!(status, 202, "17 points × S·A 9 = 153 fits 1000: {body}");
-    let (status, body) = submit(&app, &dense_path(3, json!({}))).await;
+    let (status, body) = submit(&app, &dense_path(3, 2, json!({}))).await;
     assert_eq!(status, 422, "129 points × 9 = 1161 does not: {body}");
     assert!(
         body["error"]["message"]
@@ -135,7 +101,7 @@ async fn each_certificate_limit_is_configurable_and_named_when_exceeded() {
     );
 
     let app = spawn_app_with(|config| config.certify.max_job_bytes = 1 << 20).await;
-    let (status, body) = submit(&app, &dense_path(3, json!({"refine": 1024}))).await;
+    let (status, body) = submit(&app, &dense_path(3, 2, json!({"refine": 1024}))).await;
     assert_eq!(status, 422, "{body}");
     assert!(
         body["error"]["message"]
@@ -170,7 +136,7 @@ async fn a_running_certificate_stops_within_a_second_of_delete_and_frees_the_wor
     let (status, body) = app
         .post_json(
             "/v1/certificates?wait=true",
-            &dense_path(3, json!({"grid": 2, "refine": 2})),
+            &dense_path(3, 2, json!({"grid": 2, "refine": 2})),
         )
         .await;
     assert_eq!(status, 200, "{body}");

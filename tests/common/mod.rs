@@ -8,6 +8,7 @@ use std::net::SocketAddr;
 use htsched::config::Config;
 use htsched::startup::{AppState, Application};
 use htsched::telemetry::{get_subscriber, init_subscriber};
+use serde_json::{json, Value};
 use tokio::sync::oneshot;
 
 pub struct TestApp {
@@ -76,4 +77,43 @@ pub async fn spawn_app_with(configure: impl FnOnce(&mut Config)) -> TestApp {
         shutdown: Some(tx),
         server: Some(server),
     }
+}
+
+/// A dense path of `s` states, 3 actions and `k` knots with pseudo-random (seeded, reproducible)
+/// rewards and stochastic rows: a workload whose size the tests choose.
+pub fn dense_path(s: usize, k: usize, options: Value) -> Value {
+    let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
+    let mut uniform = move || {
+        // xorshift64*: enough for test data, no dependency.
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        (state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let knots: Vec<Value> = (0..k)
+        .map(|i| {
+            let rewards: Vec<Vec<f64>> = (0..s)
+                .map(|_| (0..3).map(|_| uniform()).collect())
+                .collect();
+            let transitions: Vec<Vec<Vec<f64>>> = (0..s)
+                .map(|_| {
+                    (0..3)
+                        .map(|_| {
+                            let row: Vec<f64> = (0..s).map(|_| 0.05 + uniform()).collect();
+                            let total: f64 = row.iter().sum();
+                            row.iter().map(|p| p / total).collect()
+                        })
+                        .collect()
+                })
+                .collect();
+            json!({"tau": i as f64, "rewards": rewards, "transitions": transitions})
+        })
+        .collect();
+    json!({
+        "gamma": 0.9,
+        "n_states": s,
+        "n_actions": 3,
+        "path": {"kind": "knots", "knots": knots},
+        "options": options,
+    })
 }
