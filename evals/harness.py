@@ -134,7 +134,7 @@ def _spec_get(spec, key, default=None):
 
 
 def deep_tasks(cfg: dict, quick: bool) -> tuple[dict[str, Task], str | None]:
-    """The deep tasks, or ({}, why not)."""
+    """The deep tasks (config `deep.tasks` may name a subset), or ({}, why not)."""
     try:
         import evals.deep as deep  # noqa: F401 - lazy: may need torch
     except Exception as e:  # noqa: BLE001 - any import failure means "skip with a note"
@@ -142,6 +142,12 @@ def deep_tasks(cfg: dict, quick: bool) -> tuple[dict[str, Task], str | None]:
     try:
         specs = dict(deep.TASKS)
         specs.update(getattr(deep, "CONTROLS", {}))
+        only = cfg.get("deep", {}).get("tasks")
+        if only is not None:
+            unknown = sorted(set(only) - set(specs))
+            if unknown:
+                return {}, f"config deep.tasks names unknown deep tasks {unknown}; known: {sorted(specs)}"
+            specs = {n: s for n, s in specs.items() if n in only}
         return {n: DeepTask(n, spec, quick, cfg) for n, spec in specs.items()}, None
     except Exception as e:  # noqa: BLE001
         return {}, f"evals.deep failed to describe its tasks ({type(e).__name__}: {e})"

@@ -137,3 +137,14 @@ def test_a_quick_run_with_the_service():
     tr = r["schedule_trace"]
     assert len(tr["step"]) >= 10 and len(tr["step"]) == len(set(tr["step"]))
     assert all(0 < m < 1e3 for m in tr["eta_mult"])
+
+
+def test_config_deep_tasks_restricts_the_suite_and_names_unknown_tasks():
+    from evals.harness import deep_tasks
+
+    tasks, note = deep_tasks({"deep": {"tasks": ["acrobot", "acrobot_stationary"]}}, quick=True)
+    assert note is None and sorted(tasks) == ["acrobot", "acrobot_stationary"]
+    tasks, note = deep_tasks({}, quick=True)
+    assert note is None and set(tasks) == set(TASKS) | set(CONTROLS)
+    tasks, note = deep_tasks({"deep": {"tasks": ["acrobat"]}}, quick=True)
+    assert tasks == {} and "acrobat" in note
