@@ -9,6 +9,7 @@ pub mod api;
 pub mod certify;
 pub mod cli;
 pub mod config;
+pub mod durability;
 pub mod metrics;
 pub mod online;
 pub mod server;
