@@ -15,6 +15,7 @@ pub struct Config {
     pub limits: LimitsConfig,
     pub metrics: MetricsConfig,
     pub certify: CertifyConfig,
+    pub storage: StorageConfig,
     pub auth: AuthConfig,
     pub log: LogConfig,
 }
@@ -24,7 +25,8 @@ pub struct Config {
 pub struct ServerConfig {
     /// Address to listen on; port 0 picks a free port.
     pub bind: String,
-    /// Where certificates and snapshots may be written; nothing is written when unset.
+    /// Where the write-ahead log, snapshots and certificates are kept (see `[storage]`); unset,
+    /// the service keeps everything in memory and loses it at exit.
     pub data_dir: Option<PathBuf>,
     /// Longest `wait_ms` a long-poll may ask for.
     pub max_long_poll_ms: u64,
@@ -138,6 +140,57 @@ impl Default for CertifyConfig {
             max_solves: 1_000_000,
             max_work: 200_000_000,
             max_job_bytes: 2 << 30,
+        }
+    }
+}
+
+/// Durability under `server.data_dir` (ignored without it).
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct StorageConfig {
+    /// When the write-ahead log is forced to the disk.
+    pub fsync: FsyncMode,
+    /// With `fsync = "interval"`: the longest a written record waits for its fsync.
+    pub fsync_interval_ms: u64,
+    /// Snapshot the sessions and truncate the log once it has grown by this many bytes.
+    pub snapshot_log_bytes: u64,
+}
+
+impl Default for StorageConfig {
+    fn default() -> Self {
+        StorageConfig {
+            fsync: FsyncMode::Interval,
+            fsync_interval_ms: 100,
+            snapshot_log_bytes: 64 << 20,
+        }
+    }
+}
+
+/// `storage.fsync`. Every mode writes a request's record to the log file before it is
+/// acknowledged, so killing the process (`kill -9`, a panic, the OOM killer) loses nothing that
+/// was acknowledged; they differ in what a crash of the machine or a power cut can lose.
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum FsyncMode {
+    /// fsync before every acknowledgement (concurrent requests share one): loses nothing.
+    Always,
+    /// fsync at most `fsync_interval_ms` after a write: loses up to that much acknowledged work.
+    #[default]
+    #[serde(alias = "interval_ms")]
+    Interval,
+    /// Leave write-back to the kernel (typically up to 30 s of acknowledged work at risk).
+    Never,
+}
+
+impl StorageConfig {
+    pub fn fsync_policy(&self) -> crate::durability::FsyncPolicy {
+        use crate::durability::FsyncPolicy;
+        match self.fsync {
+            FsyncMode::Always => FsyncPolicy::Always,
+            FsyncMode::Interval => FsyncPolicy::Interval {
+                every: std::time::Duration::from_millis(self.fsync_interval_ms),
+            },
+            FsyncMode::Never => FsyncPolicy::Never,
         }
     }
 }
@@ -258,6 +311,22 @@ impl Config {
                 ));
             }
         }
+        let st = &self.storage;
+        if st.fsync == FsyncMode::Interval && st.fsync_interval_ms == 0 {
+            return Err(invalid(
+                "storage.fsync_interval_ms",
+                "must be at least 1 with fsync = \"interval\" (use fsync = \"always\" to sync every write)",
+            ));
+        }
+        if st.snapshot_log_bytes < 1 << 20 {
+            return Err(invalid(
+                "storage.snapshot_log_bytes",
+                format!(
+                    "must be at least 1048576 (1 MiB), got {}: every snapshot writes every session",
+                    st.snapshot_log_bytes
+                ),
+            ));
+        }
         self.auth.validate()
     }
 }
@@ -320,7 +389,9 @@ impl Config {
         if let Some(path) = file {
             figment = figment.merge(Toml::file_exact(path));
         }
-        const SECTIONS: [&str; 6] = ["server", "limits", "metrics", "certify", "auth", "log"];
+        const SECTIONS: [&str; 7] = [
+            "server", "limits", "metrics", "certify", "storage", "auth", "log",
+        ];
         // Keys reach `filter` and `map` in the case they were written (figment lowercases later).
         let env = Env::prefixed("HTSCHED_")
             .filter(|key| {
@@ -374,6 +445,29 @@ mod tests {
         let mut expected = Config::default();
         expected.server.bind = "0.0.0.0:8080".into();
         assert_eq!(config, expected);
+    }
+
+    #[test]
+    fn storage_settings_are_read_and_bad_ones_refused_by_key() {
+        figment::Jail::expect_with(|jail| {
+            jail.set_env("HTSCHED_STORAGE__FSYNC", "always");
+            let config = Config::load(None).unwrap();
+            assert_eq!(
+                config.storage.fsync_policy(),
+                crate::durability::FsyncPolicy::Always
+            );
+            jail.set_env("HTSCHED_STORAGE__FSYNC", "interval_ms");
+            jail.set_env("HTSCHED_STORAGE__FSYNC_INTERVAL_MS", "0");
+            let err = Config::load(None).unwrap_err();
+            assert!(
+                err.to_string().contains("storage.fsync_interval_ms"),
+                "{err}"
+            );
+            jail.set_env("HTSCHED_STORAGE__FSYNC", "sometimes");
+            let err = Config::load(None).unwrap_err();
+            assert!(err.to_string().contains("sometimes"), "{err}");
+            Ok(())
+        });
     }
 
     #[test]

@@ -33,6 +33,15 @@ pub struct Metrics {
     pub transitions_all_total: IntCounter,
     /// Sessions deleted by `limits.session_ttl_ms`.
     pub sessions_expired_total: IntCounter,
+    // durability (set once at start-up from the recovery report)
+    /// 1 when sessions are kept in a write-ahead log under `server.data_dir`, 0 in memory only.
+    pub durable: IntGauge,
+    pub recovery_records_replayed_total: IntCounter,
+    pub recovery_sessions: IntGauge,
+    pub recovery_duration_seconds: prometheus::Gauge,
+    /// Damaged log tails (torn or corrupt) found and dropped at start-up.
+    pub recovery_damaged_tails_total: IntCounter,
+    pub recovery_dropped_bytes_total: IntCounter,
 }
 
 /// The `(proxy, stage)` label pairs of the per-session `proxy` gauge.
@@ -155,6 +164,30 @@ impl Metrics {
             sessions_expired_total: reg!(IntCounter::with_opts(opts(
                 "sessions_expired_total",
                 "Sessions deleted after limits.session_ttl_ms without an accepted request."
+            ))),
+            durable: reg!(IntGauge::with_opts(opts(
+                "durable",
+                "1 when sessions are kept in a write-ahead log under server.data_dir, 0 in memory only."
+            ))),
+            recovery_records_replayed_total: reg!(IntCounter::with_opts(opts(
+                "recovery_records_replayed_total",
+                "Write-ahead log records replayed at start-up."
+            ))),
+            recovery_sessions: reg!(IntGauge::with_opts(opts(
+                "recovery_sessions",
+                "Sessions recovered at start-up."
+            ))),
+            recovery_duration_seconds: reg!(prometheus::Gauge::with_opts(opts(
+                "recovery_duration_seconds",
+                "Wall time of the start-up recovery (snapshot, log replay, fresh snapshot)."
+            ))),
+            recovery_damaged_tails_total: reg!(IntCounter::with_opts(opts(
+                "recovery_damaged_tails_total",
+                "Torn or corrupt write-ahead log tails found and dropped at start-up."
+            ))),
+            recovery_dropped_bytes_total: reg!(IntCounter::with_opts(opts(
+                "recovery_dropped_bytes_total",
+                "Bytes of damaged write-ahead log tail dropped at start-up."
             ))),
             registry,
         }

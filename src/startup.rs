@@ -24,6 +24,7 @@ use crate::certify::jobs::JobQueue;
 use crate::certify::Limits;
 use crate::config::Config;
 use crate::metrics::Metrics;
+use crate::online::journal::{Journal, JournalOptions};
 use crate::online::{SessionStore, StoreLimits};
 use crate::server::ConnectionLimits;
 
@@ -211,6 +212,7 @@ impl Application {
         }
         let listener = TcpListener::bind(&config.server.bind).await?;
         let state = AppState::new(config);
+        open_storage(&state)?;
         Ok(Application {
             listener,
             router: router(state.clone()),
@@ -244,6 +246,8 @@ impl Application {
     ) -> std::io::Result<()> {
         let addr = self.local_addr();
         tracing::info!(%addr, "htsched listening");
+        tracing::info!("{}", storage_notice(&self.state.config));
+        let state = self.state.clone();
         match auth_notice(&self.state.config, addr) {
             AuthNotice::Warn(message) => tracing::warn!(%addr, "{message}"),
             AuthNotice::Info(message) => tracing::info!(%addr, "{message}"),
@@ -259,14 +263,96 @@ impl Application {
             header_read_timeout: Duration::from_millis(config.server.header_read_timeout_ms),
             grace: Duration::from_millis(config.server.shutdown_grace_ms),
         };
-        crate::server::serve(self.listener, self.router, limits, async move {
+        let served = crate::server::serve(self.listener, self.router, limits, async move {
             signal.await;
             shutdown.trigger();
             // Running certificates stop at their next checkpoint (well within a second),
             // so `?wait=true` requests answer and the drain is not held up by a job.
             certificates.shutdown();
         })
-        .await
+        .await;
+        if let Some(journal) = state.sessions.journal() {
+            journal.close();
+        }
+        served
+    }
+}
+
+/// With `server.data_dir`: recover the sessions kept there, then log every accepted change to
+/// its write-ahead log. Damage found at the log's tail is reported here and in the metrics.
+fn open_storage(state: &AppState) -> std::io::Result<()> {
+    let Some(dir) = &state.config.server.data_dir else {
+        state.metrics.durable.set(0);
+        return Ok(());
+    };
+    let options = JournalOptions {
+        fsync: state.config.storage.fsync_policy(),
+        snapshot_log_bytes: state.config.storage.snapshot_log_bytes,
+    };
+    let (_, report) = Journal::open(dir, options, &state.sessions).map_err(|e| {
+        std::io::Error::new(
+            e.kind(),
+            format!("recovering the sessions in {}: {e}", dir.display()),
+        )
+    })?;
+    let m = &state.metrics;
+    m.durable.set(1);
+    m.recovery_records_replayed_total
+        .inc_by(report.records_replayed);
+    m.recovery_sessions.set(report.sessions as i64);
+    m.recovery_duration_seconds.set(report.seconds);
+    m.sessions.set(state.sessions.len() as i64);
+    if let Some((segment, damage)) = &report.damage {
+        m.recovery_damaged_tails_total.inc();
+        m.recovery_dropped_bytes_total.inc_by(damage.dropped_bytes);
+        tracing::warn!(
+            segment = %segment.display(),
+            offset = damage.offset,
+            dropped_bytes = damage.dropped_bytes,
+            reason = %damage.reason,
+            skipped_segments = report.skipped_segments.len(),
+            "write-ahead log: a damaged tail was dropped; every record before it was recovered"
+        );
+    }
+    for (tenant, handle) in state.sessions.handles() {
+        m.record_schedule(
+            &api::auth::series_label(&tenant, handle.id()),
+            &handle.schedule(),
+        );
+    }
+    tracing::info!(
+        data_dir = %dir.display(),
+        sessions = report.sessions,
+        from_snapshot = report.from_snapshot,
+        records_replayed = report.records_replayed,
+        records_skipped = report.records_skipped,
+        seconds = report.seconds,
+        "sessions recovered"
+    );
+    Ok(())
+}
+
+/// What the startup log says about durability.
+pub fn storage_notice(config: &Config) -> String {
+    match &config.server.data_dir {
+        None => "storage: in memory only (server.data_dir is unset): every session and \
+                 certificate is lost when the process exits"
+            .into(),
+        Some(dir) => {
+            let s = &config.storage;
+            let fsync = match s.fsync {
+                crate::config::FsyncMode::Always => "fsync before every answer".to_owned(),
+                crate::config::FsyncMode::Interval => {
+                    format!("fsync every {} ms", s.fsync_interval_ms)
+                }
+                crate::config::FsyncMode::Never => "no fsync".to_owned(),
+            };
+            format!(
+                "storage: durable in {} (write-ahead log, {fsync}; snapshot every {} MiB of log)",
+                dir.display(),
+                s.snapshot_log_bytes >> 20
+            )
+        }
     }
 }
 

@@ -122,6 +122,13 @@ impl From<OnlineError> for ApiError {
                 ApiError::new(StatusCode::TOO_MANY_REQUESTS, "limit_exceeded", message)
                     .with_field(limit)
             }
+            // Applied in memory but not made durable: the client must not take it as done.
+            OnlineError::Storage { .. } => ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "storage_unavailable",
+                "the change could not be made durable (see the server log); it may or may not \
+                 survive a restart",
+            ),
         }
     }
 }

@@ -74,6 +74,8 @@ pub async fn post_transitions(
                 handle.ingest(batch)?
             };
             record(&state, &sessions, &id, &outcome);
+            // Acknowledged only once durable (per `storage.fsync`, with a data directory).
+            handle.durable(outcome.lsn).await?;
             Ok(Json(outcome).into_response())
         }
         BodyKind::Ndjson => Ok(ingest_ndjson(state, sessions, handle, request.into_body()).await),
@@ -195,6 +197,18 @@ async fn ingest_ndjson(
         }
         response
     };
+    // Every answer, success or a bad line, reports lines as applied: they are durable first.
+    let fail = |error: ApiError, line: u64, progress: &NdjsonProgress| {
+        let lsn = progress.last.as_ref().map_or(0, |o| o.lsn);
+        let handle = handle.clone();
+        let response = fail(error, line, progress);
+        async move {
+            match handle.durable(lsn).await {
+                Ok(()) => response,
+                Err(error) => ApiError::from(error).into_response(),
+            }
+        }
+    };
     loop {
         let next = tokio::select! {
             next = stream.next() => next,
@@ -208,7 +222,7 @@ async fn ingest_ndjson(
                         idle.as_millis()
                     ),
                 );
-                let mut response = fail(error, line_no + 1, &progress);
+                let mut response = fail(error, line_no + 1, &progress).await;
                 response.headers_mut().insert(
                     axum::http::header::CONNECTION,
                     axum::http::HeaderValue::from_static("close"),
@@ -221,7 +235,7 @@ async fn ingest_ndjson(
                     "shutting_down",
                     "the server is stopping; resend the rest of the stream",
                 );
-                return fail(error, line_no + 1, &progress);
+                return fail(error, line_no + 1, &progress).await;
             }
         };
         let chunk = match next {
@@ -232,7 +246,7 @@ async fn ingest_ndjson(
                     "bad_body",
                     format!("reading the request body failed: {error}"),
                 );
-                return fail(error, line_no + 1, &progress);
+                return fail(error, line_no + 1, &progress).await;
             }
             None => break,
         };
@@ -245,10 +259,10 @@ async fn ingest_ndjson(
             line_no += 1;
             let line = &buffer[start..end];
             if line.len() > limit {
-                return fail(line_too_long(limit), line_no, &progress);
+                return fail(line_too_long(limit), line_no, &progress).await;
             }
             if let Err(error) = apply_line(&state, &sessions, &handle, line, &mut progress).await {
-                return fail(error, line_no, &progress);
+                return fail(error, line_no, &progress).await;
             }
             deadline = tokio::time::Instant::now() + idle;
             start = end + 1;
@@ -256,14 +270,20 @@ async fn ingest_ndjson(
         }
         buffer.drain(..start);
         if buffer.len() > limit {
-            return fail(line_too_long(limit), line_no + 1, &progress);
+            return fail(line_too_long(limit), line_no + 1, &progress).await;
         }
     }
     if !buffer.is_empty() {
         line_no += 1;
         if let Err(error) = apply_line(&state, &sessions, &handle, &buffer, &mut progress).await {
-            return fail(error, line_no, &progress);
+            return fail(error, line_no, &progress).await;
         }
+    }
+    if let Err(error) = handle
+        .durable(progress.last.as_ref().map_or(0, |o| o.lsn))
+        .await
+    {
+        return ApiError::from(error).into_response();
     }
     let schedule = match progress.last {
         Some(outcome) => outcome.schedule,
@@ -374,6 +394,7 @@ pub async fn post_q_snapshot(
         parse_json(&bytes)?
     };
     let outcome = handle.q_snapshot(snapshot)?;
+    handle.durable(outcome.lsn).await?;
     let series = sessions.series(&id);
     state.metrics.record_schedule(&series, &outcome.schedule);
     if sessions.get(&id).is_err() {

@@ -45,17 +45,39 @@ pub async fn healthz() -> Json<Health> {
 
 #[derive(Serialize, ToSchema)]
 pub struct Ready {
+    /// `ready`, or `storage_failed` (503) once the write-ahead log cannot be written.
     status: &'static str,
     sessions: usize,
+    /// `durable`: sessions are kept in a write-ahead log under `server.data_dir`; `memory`:
+    /// no data directory is set, and everything is lost when the process exits.
+    storage: &'static str,
 }
 
-/// Readiness: the service accepts work.
-#[utoipa::path(get, path = "/readyz", tag = "ops", responses((status = 200, body = Ready)))]
-pub async fn readyz(State(state): State<AppState>) -> Json<Ready> {
-    Json(Ready {
-        status: "ready",
-        sessions: state.sessions.len(),
-    })
+/// Readiness: the service accepts work, and whether what it accepts is kept.
+#[utoipa::path(get, path = "/readyz", tag = "ops", responses(
+    (status = 200, body = Ready),
+    (status = 503, description = "the write-ahead log failed: nothing more is acknowledged", body = Ready),
+))]
+pub async fn readyz(State(state): State<AppState>) -> (axum::http::StatusCode, Json<Ready>) {
+    let journal = state.sessions.journal();
+    let failed = journal.is_some_and(|j| !j.healthy());
+    let status = if failed {
+        axum::http::StatusCode::SERVICE_UNAVAILABLE
+    } else {
+        axum::http::StatusCode::OK
+    };
+    (
+        status,
+        Json(Ready {
+            status: if failed { "storage_failed" } else { "ready" },
+            sessions: state.sessions.len(),
+            storage: if journal.is_some() {
+                "durable"
+            } else {
+                "memory"
+            },
+        }),
+    )
 }
 
 /// Prometheus text exposition format. With `auth.metrics = "token"` a tenant's token is needed

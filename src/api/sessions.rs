@@ -204,6 +204,7 @@ pub async fn create_session(
     };
     let input = create.config.clone();
     let handle = sessions.create(create).map_err(create_error)?;
+    handle.durable(handle.last_lsn()).await?;
     let detail = handle.detail();
     let derived_bounds = detail.config.derived_bounds(&input);
     state
@@ -263,7 +264,8 @@ pub async fn delete_session(
     sessions: Sessions,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    sessions.delete(&id)?;
+    let lsn = sessions.delete(&id)?;
     state.metrics.remove_session(&sessions.series(&id));
+    sessions.durable(lsn).await?;
     Ok(StatusCode::NO_CONTENT)
 }

@@ -25,4 +25,7 @@ pub enum OnlineError {
     /// 413/400 for memory, decided at the edge).
     #[error("limit `{limit}` exceeded: {message}")]
     LimitExceeded { limit: String, message: String },
+    /// The journal could not make an applied mutation durable (503); the details are logged.
+    #[error("storage unavailable: {message}")]
+    Storage { message: String },
 }

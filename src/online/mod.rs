@@ -11,6 +11,7 @@ pub mod config;
 pub mod error;
 pub mod features;
 pub mod gap;
+pub mod journal;
 pub mod schedule;
 pub mod session;
 pub mod smoothing;

@@ -116,6 +116,10 @@ pub struct IngestOutcome {
     /// Wall time of each tick evaluated, for the `tick_duration_seconds` histogram.
     #[serde(skip)]
     pub tick_seconds: Vec<f64>,
+    /// The journal record of this batch (0 when the sessions are not durable): the answer
+    /// waits for it to be durable.
+    #[serde(skip)]
+    pub lsn: u64,
 }
 
 /// What an accepted Q snapshot did.
@@ -128,6 +132,9 @@ pub struct SnapshotOutcome {
     /// The tick at which this snapshot's gap counts.
     pub tick: u64,
     pub schedule: Schedule,
+    /// The journal record of this snapshot (0 when the sessions are not durable).
+    #[serde(skip)]
+    pub lsn: u64,
 }
 
 /// The snapshot part of a combined request's answer.
@@ -465,6 +472,7 @@ impl Session {
             schedule: self.schedule.clone(),
             snapshot: None,
             tick_seconds,
+            lsn: 0,
         }
     }
 
@@ -683,6 +691,7 @@ impl Session {
             kink: reading.gap <= self.kink_threshold(reading.scale),
             tick,
             schedule: self.schedule.clone(),
+            lsn: 0,
         })
     }
 

@@ -13,13 +13,16 @@
 //! propagated: validation runs before any mutation, so the state is consistent.
 
 use std::collections::{BTreeMap, HashMap};
-use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock, RwLock};
 
 use serde::Deserialize;
 use tokio::sync::watch;
 use utoipa::ToSchema;
 
-use crate::online::session::{labels_bytes, DEFAULT_HISTORY_LEN, HISTORY_ENTRY_BYTES};
+use crate::durability::Lsn;
+use crate::online::journal::{self, Journal};
+use crate::online::session::{labels_bytes, now_ms, DEFAULT_HISTORY_LEN, HISTORY_ENTRY_BYTES};
 use crate::online::{
     HistoryEntry, IngestOutcome, OnlineError, QSnapshot, Result, Schedule, Session, SessionConfig,
     SessionConfigInput, SessionDetail, SessionSummary, SnapshotOutcome, TransitionBatch,
@@ -64,6 +67,10 @@ pub struct SessionStore {
     limits: StoreLimits,
     history_len: usize,
     sessions: RwLock<Tenants>,
+    /// The write-ahead log, when the server has a data directory (attached before serving).
+    journal: OnceLock<Arc<Journal>>,
+    /// The serial number of the next session incarnation (see `online::journal`).
+    next_sid: AtomicU64,
 }
 
 fn check_id(id: &str) -> Result<()> {
@@ -88,6 +95,8 @@ impl SessionStore {
             limits,
             history_len: DEFAULT_HISTORY_LEN,
             sessions: RwLock::new(HashMap::new()),
+            journal: OnceLock::new(),
+            next_sid: AtomicU64::new(1),
         }
     }
 
@@ -99,6 +108,77 @@ impl SessionStore {
 
     pub fn limits(&self) -> &StoreLimits {
         &self.limits
+    }
+
+    /// Log every accepted mutation from now on (`online::journal::Journal::open` does this).
+    pub(crate) fn attach_journal(&self, journal: Arc<Journal>) {
+        let _ = self.journal.set(journal);
+    }
+
+    /// The journal, when the sessions are durable.
+    pub fn journal(&self) -> Option<&Arc<Journal>> {
+        self.journal.get()
+    }
+
+    /// Resolve once record `lsn` (0: none) is acknowledged by the journal's fsync policy; at
+    /// once without a journal.
+    pub async fn durable(&self, lsn: Lsn) -> Result<()> {
+        match self.journal.get() {
+            Some(journal) if lsn > 0 => journal.wait(lsn).await,
+            _ => Ok(()),
+        }
+    }
+
+    pub(crate) fn next_sid(&self) -> u64 {
+        self.next_sid.load(Ordering::SeqCst)
+    }
+
+    pub(crate) fn set_next_sid(&self, sid: u64) {
+        self.next_sid.fetch_max(sid, Ordering::SeqCst);
+    }
+
+    /// Every live session with its tenant (for snapshots and start-up metrics).
+    pub fn handles(&self) -> Vec<(String, Arc<SessionHandle>)> {
+        self.map_read()
+            .iter()
+            .flat_map(|(tenant, own)| own.values().map(|h| (tenant.clone(), h.clone())))
+            .collect()
+    }
+
+    /// Put a recovered session back, without logging and whatever the caps (it was accepted
+    /// under the caps of its time).
+    pub(crate) fn restore(
+        &self,
+        tenant: &str,
+        sid: u64,
+        mut session: Session,
+        last_lsn: Lsn,
+    ) -> Arc<SessionHandle> {
+        session.set_history_len(self.history_len);
+        let id = session.id.clone();
+        let handle = Arc::new(SessionHandle::with_identity(
+            session,
+            sid,
+            self.journal.get().cloned(),
+        ));
+        handle.set_last_lsn(last_lsn);
+        self.map_write()
+            .entry(tenant.to_owned())
+            .or_default()
+            .insert(id, handle.clone());
+        handle
+    }
+
+    /// Remove the recovered session `handle` (a logged delete), leaving a newer one of the
+    /// same id alone.
+    pub(crate) fn remove_incarnation(&self, handle: &SessionHandle) {
+        let mut map = self.map_write();
+        for own in map.values_mut() {
+            if own.get(handle.id()).is_some_and(|h| h.sid == handle.sid) {
+                own.remove(handle.id());
+            }
+        }
+        map.retain(|_, own| !own.is_empty());
     }
 
     fn map_read(&self) -> std::sync::RwLockReadGuard<'_, Tenants> {
@@ -184,7 +264,19 @@ impl SessionStore {
         }
         let mut session = Session::new(id.clone(), request.labels, config);
         session.set_history_len(self.history_len);
-        let handle = Arc::new(SessionHandle::new(session));
+        let sid = self.next_sid.fetch_add(1, Ordering::SeqCst);
+        let journal = self.journal.get().cloned();
+        // Logged under the map lock, so a create and a delete of one id are logged in order.
+        let lsn = journal.as_ref().map_or(0, |j| {
+            j.append(&journal::encode_create(
+                sid,
+                tenant,
+                &session,
+                &session.config,
+            ))
+        });
+        let handle = Arc::new(SessionHandle::with_identity(session, sid, journal));
+        handle.set_last_lsn(lsn);
         map.entry(tenant.to_owned())
             .or_default()
             .insert(id, handle.clone());
@@ -212,17 +304,26 @@ impl SessionStore {
         out
     }
 
-    pub fn delete(&self, tenant: &str, id: &str) -> Result<()> {
+    /// Delete `tenant`'s session `id`; returns the LSN of the logged delete (0 without a
+    /// journal), to wait on with [`SessionStore::durable`] before acknowledging.
+    pub fn delete(&self, tenant: &str, id: &str) -> Result<Lsn> {
         let mut map = self.map_write();
         let own = map
             .get_mut(tenant)
             .ok_or_else(|| OnlineError::SessionNotFound { id: id.to_string() })?;
-        own.remove(id)
+        let handle = own
+            .remove(id)
             .ok_or_else(|| OnlineError::SessionNotFound { id: id.to_string() })?;
         if own.is_empty() {
             map.remove(tenant);
         }
-        Ok(())
+        Ok(self.log_delete(&handle))
+    }
+
+    fn log_delete(&self, handle: &SessionHandle) -> Lsn {
+        self.journal
+            .get()
+            .map_or(0, |j| j.append(&journal::encode_delete(handle.sid)))
     }
 
     /// Remove every session whose last accepted request is more than `ttl_ms` before `now_ms`;
@@ -240,6 +341,7 @@ impl SessionStore {
                 let keep = !idle(handle);
                 if !keep {
                     expired.push((tenant.clone(), id.clone()));
+                    self.log_delete(handle);
                 }
                 keep
             });
@@ -283,25 +385,68 @@ impl Namespace {
         self.store.list(&self.tenant)
     }
 
-    pub fn delete(&self, id: &str) -> Result<()> {
+    pub fn delete(&self, id: &str) -> Result<Lsn> {
         self.store.delete(&self.tenant, id)
+    }
+
+    /// See [`SessionStore::durable`].
+    pub async fn durable(&self, lsn: Lsn) -> Result<()> {
+        self.store.durable(lsn).await
     }
 }
 
 /// A live session: the state behind a mutex and the channel that announces schedule changes.
 pub struct SessionHandle {
     id: String,
+    /// The incarnation's serial number in the journal.
+    sid: u64,
     state: Mutex<Session>,
     updates: watch::Sender<Schedule>,
+    journal: Option<Arc<Journal>>,
+    /// LSN of the last logged mutation in the state; written under the session lock.
+    last_lsn: AtomicU64,
 }
 
 impl SessionHandle {
     pub fn new(session: Session) -> Self {
+        Self::with_identity(session, 0, None)
+    }
+
+    fn with_identity(session: Session, sid: u64, journal: Option<Arc<Journal>>) -> Self {
         let (updates, _) = watch::channel(session.schedule().clone());
         SessionHandle {
             id: session.id.clone(),
+            sid,
             state: Mutex::new(session),
             updates,
+            journal,
+            last_lsn: AtomicU64::new(0),
+        }
+    }
+
+    pub(crate) fn sid(&self) -> u64 {
+        self.sid
+    }
+
+    /// LSN of the last logged mutation applied to this session (0 without a journal).
+    pub fn last_lsn(&self) -> Lsn {
+        self.last_lsn.load(Ordering::SeqCst)
+    }
+
+    pub(crate) fn set_last_lsn(&self, lsn: Lsn) {
+        self.last_lsn.store(lsn, Ordering::SeqCst);
+    }
+
+    /// Tell subscribers the current schedule (after recovery rebuilt the state).
+    pub(crate) fn announce(&self) {
+        self.updates.send_replace(self.schedule());
+    }
+
+    /// Resolve once record `lsn` (from an outcome) is acknowledged by the fsync policy.
+    pub async fn durable(&self, lsn: Lsn) -> Result<()> {
+        match &self.journal {
+            Some(journal) if lsn > 0 => journal.wait(lsn).await,
+            _ => Ok(()),
         }
     }
 
@@ -318,17 +463,46 @@ impl SessionHandle {
         f(&mut self.lock())
     }
 
-    /// Validate and apply a batch; notify subscribers if the schedule version moved.
+    /// Validate and apply a batch; notify subscribers if the schedule version moved. With a
+    /// journal the batch is logged (`outcome.lsn`); wait on [`SessionHandle::durable`] before
+    /// acknowledging it.
     pub fn ingest(&self, batch: TransitionBatch) -> Result<IngestOutcome> {
-        let outcome = self.lock().ingest(batch)?;
+        // Encoded before the lock; the logged time replaces the session's clock read, so a
+        // replay sets the same `last_activity_ms`.
+        let ts = now_ms();
+        let record = self
+            .journal
+            .as_ref()
+            .map(|j| (j, journal::encode_ingest(self.sid, ts, &batch)));
+        let mut session = self.lock();
+        let mut outcome = session.ingest(batch)?;
+        if let Some((journal, record)) = record {
+            session.last_activity_ms = ts;
+            outcome.lsn = journal.append(&record);
+            self.set_last_lsn(outcome.lsn);
+        }
+        drop(session);
         if outcome.updates > 0 {
             self.updates.send_replace(outcome.schedule.clone());
         }
         Ok(outcome)
     }
 
+    /// Record a Q snapshot (logged like a batch).
     pub fn q_snapshot(&self, snapshot: QSnapshot) -> Result<SnapshotOutcome> {
-        self.lock().q_snapshot(snapshot)
+        let ts = now_ms();
+        let record = self
+            .journal
+            .as_ref()
+            .map(|j| (j, journal::encode_q_snapshot(self.sid, ts, &snapshot)));
+        let mut session = self.lock();
+        let mut outcome = session.q_snapshot(snapshot)?;
+        if let Some((journal, record)) = record {
+            session.last_activity_ms = ts;
+            outcome.lsn = journal.append(&record);
+            self.set_last_lsn(outcome.lsn);
+        }
+        Ok(outcome)
     }
 
     pub fn schedule(&self) -> Schedule {
