@@ -295,6 +295,21 @@ fn open_storage(state: &AppState) -> std::io::Result<()> {
             format!("recovering the sessions in {}: {e}", dir.display()),
         )
     })?;
+    let jobs = state
+        .certificates
+        .persist_in(&dir.join("certificates"))
+        .map_err(|e| {
+            std::io::Error::new(
+                e.kind(),
+                format!("recovering the certificates in {}: {e}", dir.display()),
+            )
+        })?;
+    tracing::info!(
+        finished = jobs.finished,
+        requeued = jobs.requeued,
+        failed = jobs.failed,
+        "certificate jobs recovered"
+    );
     let m = &state.metrics;
     m.durable.set(1);
     m.recovery_records_replayed_total

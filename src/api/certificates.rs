@@ -160,6 +160,14 @@ fn job_error(error: JobError) -> ApiError {
             ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "shutting_down", message)
         }
         JobError::WorkerSpawn { .. } => ApiError::internal(message),
+        JobError::Storage { .. } => {
+            tracing::error!(%message, "certificate job not queued");
+            ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "storage_unavailable",
+                "the job could not be kept in the data directory (see the server log)",
+            )
+        }
     }
 }
 

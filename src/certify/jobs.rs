@@ -16,17 +16,24 @@
 //! - [`JobQueue::shutdown`] (and dropping the pool) drops the queued jobs and stops the running
 //!   ones the same way, so a server stops within about a second whatever it was computing.
 //!
+//! - with [`JobQueue::persist_in`] (a data directory), a job's input is on disk before `submit`
+//!   returns, and its outcome before it shows as finished; at start-up finished jobs come back
+//!   as they were and unfinished ones (queued, running, or stopped by a shutdown) are queued
+//!   again, or failed with the reason when their input cannot be read.
+//!
 //! `new` only allocates: threads start on the first `submit`, so building the pool at start-up
 //! cannot fail. Dropping the pool stops the workers after their current job. Nothing here knows
 //! about HTTP; metrics arrive through the [`JobObserver`] hook.
 
 use std::collections::{HashMap, VecDeque};
+use std::io;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tokio::sync::oneshot;
 
 use super::report::ReportOptions;
@@ -158,6 +165,9 @@ pub enum JobError {
     ShuttingDown,
     #[error("could not start a certificate worker thread: {message}")]
     WorkerSpawn { message: String },
+    /// The input could not be written to the data directory, so the job was not queued.
+    #[error("could not keep the job in the data directory: {message}")]
+    Storage { message: String },
 }
 
 /// Hooks for metrics: called with the pool's lock released, from any thread.
@@ -185,6 +195,104 @@ struct Shared {
     work: Condvar,
     keep_finished: AtomicUsize,
     observer: OnceLock<Arc<dyn JobObserver>>,
+    /// Where jobs are kept across restarts, when the server has a data directory.
+    persist: OnceLock<Persist>,
+}
+
+/// The files of persisted jobs: `{id}.input.json` from submission until the outcome is
+/// written, `{id}.done.cbor` once finished (CBOR: a certificate may hold non-finite values).
+/// Each is written to a temporary name, synced and renamed, so a file is whole or absent.
+struct Persist {
+    dir: PathBuf,
+}
+
+#[derive(Serialize, Deserialize)]
+struct SavedInput {
+    owner: String,
+    submitted_ms: u64,
+    input: PathInput,
+}
+
+#[derive(Serialize, Deserialize)]
+struct SavedJob {
+    owner: String,
+    submitted_ms: u64,
+    started_ms: Option<u64>,
+    finished_ms: Option<u64>,
+    xi: Option<f64>,
+    error: Option<SavedFailure>,
+    result: Option<Certificate>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct SavedFailure {
+    code: String,
+    message: String,
+    field: Option<String>,
+}
+
+/// The failure codes, as the `&'static str` that [`JobFailure`] holds.
+fn failure_code(code: &str) -> &'static str {
+    match code {
+        "invalid_input" => "invalid_input",
+        "unsupported" => "unsupported",
+        "over_limit" => "over_limit",
+        "numerical" => "numerical",
+        "cancelled" => "cancelled",
+        "interrupted" => "interrupted",
+        _ => "internal",
+    }
+}
+
+impl Persist {
+    fn input_path(&self, id: &str) -> PathBuf {
+        self.dir.join(format!("{id}.input.json"))
+    }
+
+    fn done_path(&self, id: &str) -> PathBuf {
+        self.dir.join(format!("{id}.done.cbor"))
+    }
+
+    fn write(&self, path: &Path, bytes: &[u8]) -> io::Result<()> {
+        let temp = path.with_extension("tmp");
+        {
+            use std::io::Write;
+            let mut file = std::fs::File::create(&temp)?;
+            file.write_all(bytes)?;
+            file.sync_all()?;
+        }
+        std::fs::rename(&temp, path)?;
+        crate::durability::wal::sync_dir(&self.dir)
+    }
+
+    fn save_input(&self, id: &str, saved: &SavedInput) -> io::Result<()> {
+        let bytes = serde_json::to_vec(saved).map_err(io::Error::other)?;
+        self.write(&self.input_path(id), &bytes)
+    }
+
+    fn save_done(&self, id: &str, saved: &SavedJob) -> io::Result<()> {
+        let mut bytes = Vec::new();
+        ciborium::into_writer(saved, &mut bytes).map_err(io::Error::other)?;
+        self.write(&self.done_path(id), &bytes)?;
+        let _ = std::fs::remove_file(self.input_path(id));
+        Ok(())
+    }
+
+    fn remove(&self, id: &str) {
+        let _ = std::fs::remove_file(self.input_path(id));
+        let _ = std::fs::remove_file(self.done_path(id));
+    }
+}
+
+/// What [`JobQueue::persist_in`] found.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RecoveredJobs {
+    /// Finished jobs restored as they were.
+    pub finished: usize,
+    /// Unfinished jobs queued again.
+    pub requeued: usize,
+    /// Unfinished jobs whose input could not be read: failed, with the reason.
+    pub failed: usize,
 }
 
 #[derive(Default)]
@@ -299,6 +407,7 @@ impl JobQueue {
                 work: Condvar::new(),
                 keep_finished: AtomicUsize::new(DEFAULT_KEEP_FINISHED),
                 observer: OnceLock::new(),
+                persist: OnceLock::new(),
             }),
         }
     }
@@ -343,13 +452,189 @@ impl JobQueue {
 
     /// [`JobQueue::submit`] for `owner`.
     pub fn submit_as(&self, owner: &str, input: PathInput) -> Result<JobSnapshot, JobError> {
-        let report = ReportOptions::from_input(&input);
+        let id = uuid::Uuid::new_v4().to_string();
+        let submitted_ms = now_ms();
+        if let Some(persist) = self.shared.persist.get() {
+            let saved = SavedInput {
+                owner: owner.to_owned(),
+                submitted_ms,
+                input,
+            };
+            persist
+                .save_input(&id, &saved)
+                .map_err(|e| JobError::Storage {
+                    message: e.to_string(),
+                })?;
+            let submitted = self.submit_input(id.clone(), saved, false);
+            if submitted.is_err() {
+                persist.remove(&id);
+            }
+            return submitted;
+        }
+        let saved = SavedInput {
+            owner: owner.to_owned(),
+            submitted_ms,
+            input,
+        };
+        self.submit_input(id, saved, false)
+    }
+
+    fn submit_input(
+        &self,
+        id: String,
+        saved: SavedInput,
+        recovered: bool,
+    ) -> Result<JobSnapshot, JobError> {
+        let report = ReportOptions::from_input(&saved.input);
         let limits = self.limits;
-        self.submit_owned(
-            owner,
+        let input = saved.input;
+        self.submit_owned_with(
+            id,
+            &saved.owner,
+            saved.submitted_ms,
             Box::new(move |progress| super::certify_within(&input, progress, &limits)),
             report,
+            recovered,
         )
+    }
+
+    /// Keep jobs in `dir` from now on, and bring back the jobs kept there (see the module doc).
+    /// Call once, before the first submission.
+    pub fn persist_in(&self, dir: &Path) -> io::Result<RecoveredJobs> {
+        std::fs::create_dir_all(dir)?;
+        let persist = Persist {
+            dir: dir.to_owned(),
+        };
+        let mut inputs = Vec::new();
+        let mut done = Vec::new();
+        for entry in std::fs::read_dir(dir)? {
+            let path = entry?.path();
+            let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+                continue;
+            };
+            if let Some(id) = name.strip_suffix(".done.cbor") {
+                done.push(id.to_owned());
+            } else if let Some(id) = name.strip_suffix(".input.json") {
+                inputs.push(id.to_owned());
+            } else if name.ends_with(".tmp") {
+                let _ = std::fs::remove_file(&path);
+            }
+        }
+        let mut report = RecoveredJobs::default();
+        let mut finished: Vec<(u64, String, Job)> = Vec::new();
+        for id in &done {
+            let read = std::fs::read(persist.done_path(id)).and_then(|bytes| {
+                ciborium::from_reader::<SavedJob, _>(&bytes[..]).map_err(io::Error::other)
+            });
+            match read {
+                Ok(saved) => {
+                    let job = Job {
+                        owner: saved.owner,
+                        status: if saved.result.is_some() {
+                            JobStatus::Done
+                        } else {
+                            JobStatus::Failed
+                        },
+                        progress: Arc::new(AtomicProgress::new()),
+                        submitted_ms: saved.submitted_ms,
+                        started_ms: saved.started_ms,
+                        finished_ms: saved.finished_ms,
+                        error: saved.error.map(|f| JobFailure {
+                            code: failure_code(&f.code),
+                            message: f.message,
+                            field: f.field,
+                        }),
+                        result: saved.result.map(Arc::new),
+                        task: None,
+                        span: tracing::Span::none(),
+                        waiters: Vec::new(),
+                        report: ReportOptions { xi: saved.xi },
+                    };
+                    if job.status == JobStatus::Done {
+                        job.progress.raise_to(1.0);
+                    }
+                    finished.push((job.finished_ms.unwrap_or(0), id.clone(), job));
+                }
+                Err(error) => {
+                    tracing::error!(job = %id, %error, "a finished certificate could not be read back");
+                }
+            }
+        }
+        finished.sort_by(|a, b| (a.0, &a.1).cmp(&(b.0, &b.1)));
+        {
+            let mut state = self.lock();
+            for (_, id, job) in finished {
+                state.finished.push_back(id.clone());
+                state.jobs.insert(id, job);
+                report.finished += 1;
+            }
+        }
+        let _ = self.shared.persist.set(persist);
+        let persist = self.shared.persist.get().expect("just set");
+        let mut unfinished: Vec<(u64, String, SavedInput)> = Vec::new();
+        for id in inputs.into_iter().filter(|id| !done.contains(id)) {
+            let read = std::fs::read(persist.input_path(&id)).and_then(|bytes| {
+                serde_json::from_slice::<SavedInput>(&bytes).map_err(io::Error::other)
+            });
+            match read {
+                Ok(saved) => unfinished.push((saved.submitted_ms, id, saved)),
+                Err(error) => {
+                    // Never silently gone: a failed job that says why.
+                    let message = format!(
+                        "the job was interrupted by a restart and its input could not be read \
+                         back ({error}); submit it again"
+                    );
+                    let job = SavedJob {
+                        owner: String::new(),
+                        submitted_ms: 0,
+                        started_ms: None,
+                        finished_ms: Some(now_ms()),
+                        xi: None,
+                        error: Some(SavedFailure {
+                            code: "interrupted".into(),
+                            message: message.clone(),
+                            field: None,
+                        }),
+                        result: None,
+                    };
+                    let _ = persist.save_done(&id, &job);
+                    let mut state = self.lock();
+                    state.finished.push_back(id.clone());
+                    state.jobs.insert(
+                        id,
+                        Job {
+                            owner: String::new(),
+                            status: JobStatus::Failed,
+                            progress: Arc::new(AtomicProgress::new()),
+                            submitted_ms: 0,
+                            started_ms: None,
+                            finished_ms: job.finished_ms,
+                            error: Some(JobFailure {
+                                code: "interrupted",
+                                message,
+                                field: None,
+                            }),
+                            result: None,
+                            task: None,
+                            span: tracing::Span::none(),
+                            waiters: Vec::new(),
+                            report: ReportOptions::default(),
+                        },
+                    );
+                    report.failed += 1;
+                }
+            }
+        }
+        unfinished.sort_by(|a, b| (a.0, &a.1).cmp(&(b.0, &b.1)));
+        for (_, id, saved) in unfinished {
+            match self.submit_input(id.clone(), saved, true) {
+                Ok(_) => report.requeued += 1,
+                Err(error) => {
+                    tracing::error!(job = %id, %error, "an unfinished certificate could not be queued again");
+                }
+            }
+        }
+        Ok(report)
     }
 
     /// Queue any task (the pool does not care what computes the certificate).
@@ -372,13 +657,28 @@ impl JobQueue {
         task: Task,
         report: ReportOptions,
     ) -> Result<JobSnapshot, JobError> {
+        let id = uuid::Uuid::new_v4().to_string();
+        self.submit_owned_with(id, owner, now_ms(), task, report, false)
+    }
+
+    /// Queue `task` as job `id`; a recovered job is queued even past the capacity (it was
+    /// admitted under it before the restart).
+    fn submit_owned_with(
+        &self,
+        id: String,
+        owner: &str,
+        submitted_ms: u64,
+        task: Task,
+        report: ReportOptions,
+        recovered: bool,
+    ) -> Result<JobSnapshot, JobError> {
         let (snapshot, in_flight) = {
             let mut state = self.lock();
             if state.shutdown {
                 return Err(JobError::ShuttingDown);
             }
             let in_flight = state.in_flight();
-            if in_flight >= self.capacity {
+            if in_flight >= self.capacity && !recovered {
                 drop(state);
                 self.notify_outcome(JobOutcome::Refused, None);
                 return Err(JobError::QueueFull {
@@ -387,12 +687,11 @@ impl JobQueue {
                 });
             }
             self.start_workers(&mut state)?;
-            let id = uuid::Uuid::new_v4().to_string();
             let job = Job {
                 owner: owner.to_owned(),
                 status: JobStatus::Queued,
                 progress: Arc::new(AtomicProgress::new()),
-                submitted_ms: now_ms(),
+                submitted_ms,
                 started_ms: None,
                 finished_ms: None,
                 error: None,
@@ -463,6 +762,9 @@ impl JobQueue {
             }
             (job, state.in_flight())
         };
+        if let Some(persist) = self.shared.persist.get() {
+            persist.remove(id);
+        }
         if removed.status == JobStatus::Queued {
             self.notify_outcome(JobOutcome::Cancelled, None);
         }
@@ -591,6 +893,48 @@ fn lock(shared: &Shared) -> MutexGuard<'_, State> {
         .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
+/// Write a finished job's outcome before it shows as finished, so what a client saw finished
+/// survives a crash. A job stopped by the server's shutdown keeps only its input: it runs again
+/// after the restart. A job deleted meanwhile leaves nothing.
+fn persist_outcome(
+    shared: &Shared,
+    persist: &Persist,
+    id: &str,
+    result: Option<&Certificate>,
+    error: Option<&JobFailure>,
+) {
+    let saved = {
+        let state = lock(shared);
+        let Some(job) = state.jobs.get(id) else {
+            persist.remove(id);
+            return;
+        };
+        if state.shutdown && error.is_some_and(|e| e.code == "cancelled") {
+            return;
+        }
+        SavedJob {
+            owner: job.owner.clone(),
+            submitted_ms: job.submitted_ms,
+            started_ms: job.started_ms,
+            finished_ms: Some(now_ms()),
+            xi: job.report.xi,
+            error: error.map(|e| SavedFailure {
+                code: e.code.to_owned(),
+                message: e.message.clone(),
+                field: e.field.clone(),
+            }),
+            result: None,
+        }
+    };
+    let saved = SavedJob {
+        result: result.cloned(),
+        ..saved
+    };
+    if let Err(error) = persist.save_done(id, &saved) {
+        tracing::error!(job = %id, %error, "a finished certificate could not be written; it runs again after a restart");
+    }
+}
+
 fn worker(shared: Arc<Shared>) {
     loop {
         let (id, task, progress, span) = {
@@ -646,6 +990,9 @@ fn worker(shared: Arc<Shared>) {
             }
         };
         let keep = shared.keep_finished.load(Ordering::Relaxed);
+        if let Some(persist) = shared.persist.get() {
+            persist_outcome(&shared, persist, &id, result.as_deref(), error.as_ref());
+        }
         let (outcome, waiters, snapshot, in_flight) = {
             let mut state = lock(&shared);
             state.running -= 1;
@@ -669,6 +1016,9 @@ fn worker(shared: Arc<Shared>) {
                     while state.finished.len() > keep {
                         if let Some(oldest) = state.finished.pop_front() {
                             state.jobs.remove(&oldest);
+                            if let Some(persist) = shared.persist.get() {
+                                persist.remove(&oldest);
+                            }
                         }
                     }
                     (outcome, waiters, Some(snapshot), state.in_flight())
@@ -1013,5 +1363,57 @@ mod tests {
         assert_eq!((queue.workers, queue.capacity), (1, 1));
         let job = queue.submit_task(instant_ok()).unwrap();
         assert_eq!(finished(&queue, &job.id).status, JobStatus::Done);
+    }
+
+    #[test]
+    fn finished_jobs_survive_a_restart_and_unfinished_ones_come_back_queued() {
+        let dir = tempfile::tempdir().unwrap();
+        let input = || crate::certify::testing::random_dense_path(3, 4, 2, 3);
+        let queue = JobQueue::new(1, 4);
+        assert_eq!(queue.persist_in(dir.path()).unwrap(), RecoveredJobs::default());
+        let done = queue.submit_as("team-a", input()).unwrap();
+        let done = finished(&queue, &done.id);
+        assert_eq!(done.status, JobStatus::Done);
+        // A job that never finished: its input is there, its outcome is not (a crash).
+        let saved = SavedInput {
+            owner: "team-b".into(),
+            submitted_ms: 5,
+            input: input(),
+        };
+        let persist = queue.shared.persist.get().unwrap();
+        persist.save_input("pending", &saved).unwrap();
+        std::fs::write(persist.input_path("unreadable"), b"{not json").unwrap();
+        drop(queue);
+
+        let again = JobQueue::new(1, 4);
+        let report = again.persist_in(dir.path()).unwrap();
+        assert_eq!(
+            report,
+            RecoveredJobs {
+                finished: 1,
+                requeued: 1,
+                failed: 1
+            }
+        );
+        let back = again.get_as("team-a", &done.id).expect("the finished job is back");
+        assert_eq!(back.status, JobStatus::Done);
+        assert_eq!(
+            serde_json::to_value(back.result.as_deref().unwrap()).unwrap(),
+            serde_json::to_value(done.result.as_deref().unwrap()).unwrap()
+        );
+        assert_eq!(back.report, done.report);
+        assert!(again.get_as("team-b", &done.id).is_none(), "owners are kept");
+        let rerun = finished(&again, "pending");
+        assert_eq!(rerun.status, JobStatus::Done, "the unfinished job ran again");
+        let lost = again.get("unreadable").unwrap();
+        assert_eq!(lost.status, JobStatus::Failed);
+        assert_eq!(lost.error.unwrap().code, "interrupted");
+        // A deleted job leaves nothing behind.
+        assert!(again.delete_as("team-a", &done.id));
+        drop(again);
+        let third = JobQueue::new(1, 4);
+        let report = third.persist_in(dir.path()).unwrap();
+        assert_eq!((report.finished, report.requeued), (2, 0));
+        assert!(third.get(&done.id).is_none());
     }
 }
