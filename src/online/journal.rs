@@ -318,6 +318,13 @@ impl Journal {
         // The state now stands for every record before `next_lsn`: snapshot it there, and
         // the old segments (a damaged one included) go.
         journal.write_snapshot(store, false)?;
+        // Segments that did not follow on are set aside, not deleted, and never read again:
+        // the new log could otherwise grow up to their first LSN and make them look continuous.
+        for path in &report.skipped_segments {
+            let aside = path.with_extension("log.skipped");
+            std::fs::rename(path, &aside)?;
+            tracing::warn!(segment = %path.display(), moved_to = %aside.display(), "write-ahead log: a segment after the damage was set aside unread");
+        }
         report.seconds = started.elapsed().as_secs_f64();
         journal.spawn_snapshotter(Arc::downgrade(store));
         Ok((journal, report))
