@@ -1370,7 +1370,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let input = || crate::certify::testing::random_dense_path(3, 4, 2, 3);
         let queue = JobQueue::new(1, 4);
-        assert_eq!(queue.persist_in(dir.path()).unwrap(), RecoveredJobs::default());
+        assert_eq!(
+            queue.persist_in(dir.path()).unwrap(),
+            RecoveredJobs::default()
+        );
         let done = queue.submit_as("team-a", input()).unwrap();
         let done = finished(&queue, &done.id);
         assert_eq!(done.status, JobStatus::Done);
@@ -1395,16 +1398,25 @@ mod tests {
                 failed: 1
             }
         );
-        let back = again.get_as("team-a", &done.id).expect("the finished job is back");
+        let back = again
+            .get_as("team-a", &done.id)
+            .expect("the finished job is back");
         assert_eq!(back.status, JobStatus::Done);
         assert_eq!(
             serde_json::to_value(back.result.as_deref().unwrap()).unwrap(),
             serde_json::to_value(done.result.as_deref().unwrap()).unwrap()
         );
         assert_eq!(back.report, done.report);
-        assert!(again.get_as("team-b", &done.id).is_none(), "owners are kept");
+        assert!(
+            again.get_as("team-b", &done.id).is_none(),
+            "owners are kept"
+        );
         let rerun = finished(&again, "pending");
-        assert_eq!(rerun.status, JobStatus::Done, "the unfinished job ran again");
+        assert_eq!(
+            rerun.status,
+            JobStatus::Done,
+            "the unfinished job ran again"
+        );
         let lost = again.get("unreadable").unwrap();
         assert_eq!(lost.status, JobStatus::Failed);
         assert_eq!(lost.error.unwrap().code, "interrupted");
