@@ -13,4 +13,5 @@ pub mod metrics;
 pub mod online;
 pub mod server;
 pub mod startup;
+pub mod state;
 pub mod telemetry;

@@ -1,4 +1,5 @@
-//! Wiring: shared state, the router with its layers, and the server's life cycle.
+//! Wiring: the router with its layers, and the server's life cycle. The shared state lives in
+//! [`crate::state`], so handlers never import this module.
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -18,81 +19,12 @@ use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 
 use crate::api;
-use crate::api::auth::{authenticate, Authenticator};
-use crate::api::limits::{request_limits, RequestLimits};
-use crate::certify::jobs::JobQueue;
-use crate::certify::Limits;
+use crate::api::auth::authenticate;
+use crate::api::limits::request_limits;
 use crate::config::Config;
 use crate::metrics::Metrics;
-use crate::online::{SessionStore, StoreLimits};
 use crate::server::ConnectionLimits;
-
-/// Everything a handler may need. Cheap to clone.
-#[derive(Clone)]
-pub struct AppState {
-    pub config: Arc<Config>,
-    pub sessions: Arc<SessionStore>,
-    pub metrics: Arc<Metrics>,
-    pub certificates: Arc<JobQueue>,
-    /// The tenants and their token hashes (`[auth]`).
-    pub auth: Arc<Authenticator>,
-    /// The concurrency limit and the request body deadline.
-    pub request_limits: Arc<RequestLimits>,
-    /// The latest `/metrics` text and when its rendering began (see `api::ops`).
-    pub metrics_render: Arc<tokio::sync::Mutex<Option<(Instant, axum::body::Bytes)>>>,
-    pub shutdown: Shutdown,
-}
-
-/// Tells long-lived responses (SSE, long-polls, NDJSON streams) that the server is stopping, so
-/// a graceful shutdown finishes them instead of waiting on their clients forever.
-#[derive(Clone, Default)]
-pub struct Shutdown(Arc<tokio::sync::watch::Sender<bool>>);
-
-impl Shutdown {
-    pub fn trigger(&self) {
-        self.0.send_replace(true);
-    }
-
-    /// Resolves once `trigger` has been called (at once if it already was).
-    pub async fn wait(&self) {
-        let mut receiver = self.0.subscribe();
-        let _ = receiver.wait_for(|&stopping| stopping).await;
-    }
-}
-
-impl AppState {
-    pub fn new(config: Config) -> AppState {
-        let sessions = SessionStore::new(StoreLimits {
-            max_sessions: config.limits.max_sessions,
-            max_session_bytes: config.limits.max_session_bytes,
-            max_labels: config.limits.max_labels,
-            max_label_bytes: config.limits.max_label_bytes,
-        })
-        .with_history_len(config.limits.history_len);
-        let metrics = Arc::new(Metrics::new(config.metrics.per_session));
-        let certificates = JobQueue::new(config.certify.workers, config.certify.queue_capacity)
-            .with_keep_finished(config.certify.keep_finished)
-            .with_limits(Limits {
-                max_solves: config.certify.max_solves,
-                max_work: config.certify.max_work,
-                max_bytes: config.certify.max_job_bytes,
-            });
-        certificates.set_observer(metrics.clone());
-        AppState {
-            metrics,
-            sessions: Arc::new(sessions),
-            certificates: Arc::new(certificates),
-            auth: Arc::new(Authenticator::new(&config.auth)),
-            metrics_render: Arc::default(),
-            request_limits: Arc::new(RequestLimits::new(
-                config.limits.max_concurrent_requests,
-                Duration::from_millis(config.server.request_timeout_ms),
-            )),
-            shutdown: Shutdown::default(),
-            config: Arc::new(config),
-        }
-    }
-}
+pub use crate::state::{AppState, Shutdown};
 
 #[derive(OpenApi)]
 #[openapi(info(

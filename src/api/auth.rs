@@ -28,7 +28,7 @@ use subtle::ConstantTimeEq;
 use crate::api::ApiError;
 use crate::config::{AuthConfig, MetricsAccess};
 use crate::online::Namespace;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// Who a request acts for. The anonymous tenant (`""`) is the only one while auth is off.
 #[derive(Clone, Debug, PartialEq, Eq)]

@@ -33,7 +33,7 @@ use crate::certify::jobs::{
 use crate::certify::report::{self, ReportOptions};
 use crate::certify::{self as engine, PathInput, RingRegime};
 use crate::metrics::Metrics;
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// Largest estimated cost that `?wait=true` waits for: ≈ 2 s of one core in a release build
 /// (one cost unit measured at ≈ 0.1 ns, see [`engine::Estimate::cost`]).

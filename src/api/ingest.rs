@@ -27,7 +27,7 @@ use crate::api::{ApiError, Json};
 use crate::online::{
     IngestOutcome, QSnapshot, Schedule, SessionHandle, SnapshotOutcome, TransitionBatch,
 };
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// Bodies (or NDJSON lines) above this size are parsed and applied on the blocking pool. Measured
 /// (docs/online-api.md): a 4,096-row tabular batch is ~100 KB and costs well over 1 ms of parsing

@@ -20,7 +20,7 @@ use utoipa::{IntoParams, ToSchema};
 use crate::api::auth::Sessions;
 use crate::api::{ApiError, Json};
 use crate::online::{HistoryEntry, Schedule};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 /// How often a waiting stream re-checks that its session still exists.
 const LIVENESS_CHECK: Duration = Duration::from_millis(500);

@@ -18,7 +18,7 @@ use utoipa_axum::{router::OpenApiRouter, routes};
 use crate::api::auth::Sessions;
 use crate::api::{ApiError, Json};
 use crate::online::{CreateSession, OnlineError, SessionConfig, SessionSummary};
-use crate::startup::AppState;
+use crate::state::AppState;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
