@@ -6,7 +6,6 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::api::certificates::parse_path_input;
 use crate::certify::report::{self, ReportOptions};
 use crate::certify::{self, Progress, RingRegime};
 
@@ -106,10 +105,11 @@ pub fn certify_command(args: &CertifyArgs) -> CommandResult {
         std::fs::read(&args.path)
             .map_err(|e| format!("cannot read {}: {e}", args.path.display()))?
     };
-    let input = parse_path_input(&bytes).map_err(|e| match &e.field {
+    let input = crate::certify::PathInput::from_json(&bytes).map_err(|e| match &e.field {
         Some(field) => format!("{}: {} (field `{field}`)", args.path.display(), e.message),
         None => format!("{}: {}", args.path.display(), e.message),
     })?;
+    crate::certify::assess(&input).map_err(|e| format!("{}: {e}", args.path.display()))?;
     // the text of a dense path is ~3× its numbers: do not hold it while the engine runs
     let size_mb = bytes.len() as f64 / 1e6;
     drop(bytes);

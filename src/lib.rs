@@ -9,6 +9,7 @@ pub mod api;
 pub mod certify;
 pub mod cli;
 pub mod config;
+pub mod json;
 pub mod metrics;
 pub mod online;
 pub mod server;

@@ -54,9 +54,10 @@ pub fn router(state: AppState) -> Router {
                 async move { axum::Json(openapi.as_ref().clone()) }
             }),
         )
-        .fallback(|uri: axum::http::Uri| async move {
-            api::ApiError::not_found(format!("no route for `{}`", uri.path()))
-        })
+        // Every answer of the router itself in our error body too: 405 (with `Allow`) and the
+        // 404 of a route that does not exist.
+        .method_not_allowed_fallback(api::error::method_not_allowed)
+        .fallback(api::error::no_route)
         // Innermost first: the per-request bounds, then auth (an unauthenticated request takes
         // no concurrency permit), both inside the metrics layer so their 401/408/503 answers
         // are counted under their route like any other.
@@ -68,6 +69,8 @@ pub fn router(state: AppState) -> Router {
             state.auth.clone(),
             authenticate,
         ))
+        // Outside auth and the limits, so their early refusals close the connection too.
+        .layer(middleware::from_fn(api::extract::close_unread_bodies))
         .layer(middleware::from_fn_with_state(
             state.metrics.clone(),
             track_http,
@@ -92,7 +95,7 @@ pub fn router(state: AppState) -> Router {
                     tracing::info_span!("http", method = %request.method(), route, request_id)
                 }),
             PropagateRequestIdLayer::x_request_id(),
-            CatchPanicLayer::new(),
+            CatchPanicLayer::custom(api::error::panicked),
             DefaultBodyLimit::max(body_limit),
         ))
         .with_state(state)

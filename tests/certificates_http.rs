@@ -367,15 +367,26 @@ async fn bad_paths_are_refused_with_a_message_that_names_the_culprit() {
         );
     }
 
-    // Tokens JSON does not allow, and numbers beyond f64, are syntax errors at a named field.
+    // A token JSON does not allow is a syntax error, a number beyond f64 the 422 `invalid_input`
+    // it is on every route; both at a named field.
     let text = small_path().to_string();
-    for (what, body) in [
-        ("a NaN token", text.replacen("0.9,", "NaN,", 1)),
-        ("1e400", text.replacen("0.9,", "1e400,", 1)),
+    for (what, body, status, code) in [
+        (
+            "a NaN token",
+            text.replacen("0.9,", "NaN,", 1),
+            StatusCode::BAD_REQUEST,
+            "malformed_json",
+        ),
+        (
+            "1e400",
+            text.replacen("0.9,", "1e400,", 1),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_input",
+        ),
     ] {
-        let (status, error) = refused_with(&app, body).await;
-        assert_eq!(status, StatusCode::BAD_REQUEST, "{what}: {error}");
-        assert_eq!(error["code"], "malformed_json", "{what}");
+        let (got, error) = refused_with(&app, body).await;
+        assert_eq!(got, status, "{what}: {error}");
+        assert_eq!(error["code"], code, "{what}");
         assert_eq!(error["field"], "gamma", "{what}: {error}");
     }
     let (status, error) = refused_with(&app, "{\"gamma\": 0.9".into()).await;

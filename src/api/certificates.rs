@@ -16,16 +16,16 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use axum::body::{Body, Bytes};
-use axum::extract::rejection::{BytesRejection, QueryRejection};
-use axum::extract::{Path, Query, State};
-use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::body::Body;
+use axum::extract::{Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::{router::OpenApiRouter, routes};
 
 use crate::api::auth::Tenant;
+use crate::api::extract::{json_body, Path, Query};
 use crate::api::{ApiError, Json};
 use crate::certify::jobs::{
     JobError, JobFailure, JobObserver, JobOutcome, JobQueue, JobSnapshot, JobStatus,
@@ -195,177 +195,13 @@ async fn json_off_runtime<T: Serialize + Send + 'static>(
         .into_response())
 }
 
-/// Parse the uploaded path, naming the JSON path of the first error, then validate it with the
-/// engine (which names τ, state, action and field).
-pub fn parse_path_input(bytes: &[u8]) -> Result<PathInput, ApiError> {
-    parse_and_assess(bytes).map(|(input, _)| input)
-}
-
-/// [`parse_path_input`], and the engine's estimate of the job's size.
+/// Decode the uploaded path strictly, naming the JSON path of the first error, then
+/// validate it with the engine (which names τ, state, action and field); with the engine's
+/// estimate of the job's size.
 pub fn parse_and_assess(bytes: &[u8]) -> Result<(PathInput, engine::Estimate), ApiError> {
-    // Fast path: plain serde_json. Only a refused body is decoded again with path tracking,
-    // which costs about a third more on a large dense path.
-    if let Ok(input) = serde_json::from_slice::<PathInput>(bytes) {
-        let estimate = engine::assess(&input)?;
-        return Ok((input, estimate));
-    }
-    let mut deserializer = serde_json::Deserializer::from_slice(bytes);
-    let input: PathInput =
-        serde_path_to_error::deserialize(&mut deserializer).map_err(|error| {
-            let mut path = error.path().to_string();
-            let inner = error.into_inner();
-            let (status, code) = match inner.classify() {
-                serde_json::error::Category::Data => {
-                    (StatusCode::UNPROCESSABLE_ENTITY, "invalid_json")
-                }
-                serde_json::error::Category::Io
-                | serde_json::error::Category::Syntax
-                | serde_json::error::Category::Eof => (StatusCode::BAD_REQUEST, "malformed_json"),
-            };
-            let mut message = inner.to_string();
-            if status == StatusCode::UNPROCESSABLE_ENTITY {
-                if let Some((deeper, why)) = locate_data_error(bytes, &path) {
-                    path = deeper;
-                    message = why;
-                }
-            }
-            if path == "." {
-                ApiError::new(status, code, format!("invalid path JSON: {message}"))
-            } else {
-                ApiError::new(
-                    status,
-                    code,
-                    format!("invalid path JSON at `{path}`: {message}"),
-                )
-                .with_field(path)
-            }
-        })?;
-    deserializer.end().map_err(|e| {
-        ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "malformed_json",
-            format!("invalid path JSON: {e}"),
-        )
-    })?;
+    let input = PathInput::from_json(bytes)?;
     let estimate = engine::assess(&input)?;
     Ok((input, estimate))
-}
-
-/// The knots of either path kind, for locating errors inside them.
-#[derive(Deserialize)]
-struct KnotsProbe {
-    #[allow(dead_code)]
-    knots: Vec<engine::KnotInput>,
-}
-
-/// Serde buffers internally tagged (`path.kind`) and untagged (`transitions`) enums before it
-/// decodes them, so a type error inside is reported at the enum, not at the value. Decode that
-/// part again on its own to find the exact element; returns the deeper
-/// path and the reason, or `None` if nothing deeper is found. Runs only on a refused body.
-fn locate_data_error(bytes: &[u8], path: &str) -> Option<(String, String)> {
-    let root: serde_json::Value = serde_json::from_slice(bytes).ok()?;
-    let mut path = path.to_owned();
-    let mut found = None;
-    // Each round goes one enum deeper: `path` → `path.knots[k].transitions` → the element.
-    // Transitions are decoded in the layout their first entry shows (a number: dense).
-    for _ in 0..3 {
-        let value = navigate(&root, &path)?;
-        let last = path.rsplit('.').next().unwrap_or("");
-        let error: Option<serde_path_to_error::Error<serde_json::Error>> = if path == "path" {
-            serde_path_to_error::deserialize::<_, KnotsProbe>(value).err()
-        } else if last.starts_with("transitions") && !last.contains('[') {
-            // Sparse rows hold `[s', p]` pairs where dense rows hold numbers: the first entry
-            // that is either tells which layout was meant.
-            let looks_sparse = value
-                .as_array()
-                .into_iter()
-                .flatten()
-                .flat_map(|state| state.as_array().into_iter().flatten())
-                .flat_map(|row| row.as_array().into_iter().flatten())
-                .find(|entry| entry.is_number() || entry.is_array())
-                .is_some_and(serde_json::Value::is_array);
-            if looks_sparse {
-                serde_path_to_error::deserialize::<_, Vec<Vec<Vec<(usize, f64)>>>>(value).err()
-            } else {
-                serde_path_to_error::deserialize::<_, Vec<Vec<Vec<f64>>>>(value).err()
-            }
-        } else {
-            None
-        };
-        let Some(best) = error else {
-            break;
-        };
-        let sub = best.path().to_string();
-        if sub == "." {
-            break;
-        }
-        path = if sub.starts_with('[') {
-            format!("{path}{sub}")
-        } else {
-            format!("{path}.{sub}")
-        };
-        found = Some((path.clone(), best.into_inner().to_string()));
-    }
-    found
-}
-
-/// The value at a serde_path_to_error path such as `path.knots[0].rewards[1]`.
-fn navigate<'a>(root: &'a serde_json::Value, path: &str) -> Option<&'a serde_json::Value> {
-    let mut value = root;
-    for part in path.split('.') {
-        let (name, indices) = match part.split_once('[') {
-            Some((name, rest)) => (name, Some(rest)),
-            None => (part, None),
-        };
-        if !name.is_empty() {
-            value = value.get(name)?;
-        }
-        if let Some(indices) = indices {
-            for index in indices.trim_end_matches(']').split("][") {
-                value = value.get(index.parse::<usize>().ok()?)?;
-            }
-        }
-    }
-    Some(value)
-}
-
-fn check_json_content_type(headers: &HeaderMap) -> Result<(), ApiError> {
-    let Some(value) = headers.get(header::CONTENT_TYPE) else {
-        return Ok(());
-    };
-    let json = value
-        .to_str()
-        .ok()
-        .and_then(|v| v.split(';').next())
-        .map(|mime| {
-            let mime = mime.trim().to_ascii_lowercase();
-            mime == "application/json" || mime.ends_with("+json")
-        })
-        .unwrap_or(false);
-    if json {
-        Ok(())
-    } else {
-        Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported_media_type",
-            "expected `Content-Type: application/json`",
-        ))
-    }
-}
-
-fn body_error(rejection: BytesRejection) -> ApiError {
-    let status = rejection.status();
-    if status == StatusCode::PAYLOAD_TOO_LARGE {
-        ApiError::new(
-            status,
-            "body_too_large",
-            "the path JSON is larger than the server's body limit (`limits.max_body_bytes`); \
-             use sparse transition rows or fewer knots, or run `htsched certify` locally",
-        )
-        .with_field("limits.max_body_bytes")
-    } else {
-        ApiError::new(status, "bad_body", rejection.body_text())
-    }
 }
 
 fn accepted(job: &JobSnapshot, note: Option<String>) -> Response {
@@ -411,15 +247,10 @@ fn accepted(job: &JobSnapshot, note: Option<String>) -> Response {
 pub async fn submit_certificate(
     State(state): State<AppState>,
     tenant: Tenant,
-    query: Result<Query<SubmitQuery>, QueryRejection>,
-    headers: HeaderMap,
-    body: Result<Bytes, BytesRejection>,
+    Query(query): Query<SubmitQuery>,
+    request: Request,
 ) -> Result<Response, ApiError> {
-    let Query(query) = query.map_err(|rejection| {
-        ApiError::bad_request(format!("bad query: {}", rejection.body_text())).with_field("wait")
-    })?;
-    check_json_content_type(&headers)?;
-    let body = body.map_err(body_error)?;
+    let body = json_body(request).await?;
     let (input, estimate) = tokio::task::spawn_blocking(move || parse_and_assess(&body))
         .await
         .map_err(blocking_failed)??;
@@ -675,12 +506,7 @@ pub fn ring_params(query: &RingQuery) -> Result<(RingRegime, usize, usize), ApiE
         (status = 400, description = "A bad parameter, named in `field`"),
     )
 )]
-pub async fn ring_example(
-    query: Result<Query<RingQuery>, QueryRejection>,
-) -> Result<Response, ApiError> {
-    let Query(query) = query.map_err(|rejection| {
-        ApiError::bad_request(format!("bad query: {}", rejection.body_text()))
-    })?;
+pub async fn ring_example(Query(query): Query<RingQuery>) -> Result<Response, ApiError> {
     let (regime, n, k) = ring_params(&query)?;
     let bytes = tokio::task::spawn_blocking(move || {
         let path = engine::ring_example(regime, n, k).map_err(|error| match error {
@@ -740,13 +566,24 @@ mod tests {
         }
     }
 
+    fn parse_path_input(bytes: &[u8]) -> Result<PathInput, ApiError> {
+        parse_and_assess(bytes).map(|(input, _)| input)
+    }
+
     #[test]
     fn malformed_json_names_where_it_broke() {
         let error = parse_path_input(br#"{"gamma": 0.9, "n_states": NaN}"#).unwrap_err();
         assert_eq!(error.status, StatusCode::BAD_REQUEST);
         assert_eq!(error.field.as_deref(), Some("n_states"));
+        // beyond f64: the 422 `invalid_input` it is on every route
         let error = parse_path_input(br#"{"gamma": 1e400}"#).unwrap_err();
-        assert_eq!(error.status, StatusCode::BAD_REQUEST, "{}", error.message);
+        assert_eq!(
+            error.status,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{}",
+            error.message
+        );
+        assert_eq!(error.code, "invalid_input");
         assert_eq!(error.field.as_deref(), Some("gamma"));
         let error = parse_path_input(br#"{"gamma": "high"}"#).unwrap_err();
         assert_eq!(error.status, StatusCode::UNPROCESSABLE_ENTITY);
@@ -788,12 +625,5 @@ mod tests {
             "{}",
             error.message
         );
-    }
-
-    #[test]
-    fn navigation_follows_names_and_indices() {
-        let root = serde_json::json!({"a": {"b": [[1, 2], [3, {"c": 4}]]}});
-        assert_eq!(navigate(&root, "a.b[1][1].c"), Some(&serde_json::json!(4)));
-        assert_eq!(navigate(&root, "a.b[2]"), None);
     }
 }

@@ -1,11 +1,12 @@
 //! The one place where domain errors become HTTP responses.
 
-use axum::extract::rejection::JsonRejection;
+use axum::extract::rejection::{BytesRejection, PathRejection, QueryRejection};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
 use crate::certify::CertifyError;
+use crate::json::{JsonError, JsonErrorKind};
 use crate::online::OnlineError;
 
 /// An error on its way to the client: status, stable machine code, message and the field at
@@ -78,23 +79,7 @@ impl IntoResponse for ApiError {
                 field: self.field.as_deref(),
             },
         };
-        let mut response = (self.status, axum::Json(body)).into_response();
-        if matches!(
-            self.status,
-            StatusCode::TOO_MANY_REQUESTS | StatusCode::SERVICE_UNAVAILABLE
-        ) {
-            response
-                .headers_mut()
-                .insert(axum::http::header::RETRY_AFTER, retry_after());
-        }
-        if self.status == StatusCode::UNAUTHORIZED {
-            // RFC 6750 §3: a 401 names the scheme it expects.
-            response.headers_mut().insert(
-                axum::http::header::WWW_AUTHENTICATE,
-                axum::http::HeaderValue::from_static("Bearer realm=\"htsched\""),
-            );
-        }
-        response
+        error_response(self.status, body)
     }
 }
 
@@ -147,32 +132,101 @@ impl From<CertifyError> for ApiError {
     }
 }
 
-impl From<JsonRejection> for ApiError {
-    fn from(rejection: JsonRejection) -> Self {
-        let message = rejection.body_text();
-        match rejection {
-            JsonRejection::JsonDataError(_) => {
-                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_json", message)
-            }
-            JsonRejection::JsonSyntaxError(_) => {
-                ApiError::new(StatusCode::BAD_REQUEST, "malformed_json", message)
-            }
-            JsonRejection::MissingJsonContentType(_) => ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_media_type",
-                "expected `Content-Type: application/json`",
-            ),
-            JsonRejection::BytesRejection(rejection) => {
-                let status = rejection.status();
-                if status == StatusCode::PAYLOAD_TOO_LARGE {
-                    ApiError::new(status, "body_too_large", rejection.body_text())
-                } else {
-                    ApiError::new(status, "bad_body", rejection.body_text())
-                }
-            }
-            other => ApiError::new(other.status(), "bad_request", other.body_text()),
+impl From<JsonError> for ApiError {
+    /// The one classification of a refused JSON document (see `api::extract`).
+    fn from(error: JsonError) -> Self {
+        let (status, code) = match error.kind {
+            JsonErrorKind::Syntax => (StatusCode::BAD_REQUEST, "malformed_json"),
+            JsonErrorKind::NonFinite => (StatusCode::UNPROCESSABLE_ENTITY, "invalid_input"),
+            JsonErrorKind::Shape => (StatusCode::UNPROCESSABLE_ENTITY, "invalid_json"),
+        };
+        ApiError {
+            status,
+            code,
+            message: error.message,
+            field: error.field,
         }
     }
+}
+
+impl From<BytesRejection> for ApiError {
+    fn from(rejection: BytesRejection) -> Self {
+        let status = rejection.status();
+        if status == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::new(
+                status,
+                "body_too_large",
+                "request body is larger than the server's limit (`limits.max_body_bytes`)",
+            )
+            .with_field("limits.max_body_bytes")
+        } else {
+            ApiError::new(status, "bad_body", rejection.body_text())
+        }
+    }
+}
+
+impl From<PathRejection> for ApiError {
+    fn from(rejection: PathRejection) -> Self {
+        let status = match rejection.status() {
+            status if status.is_server_error() => return ApiError::internal(rejection.body_text()),
+            status => status,
+        };
+        ApiError::new(status, "bad_path", rejection.body_text()).with_field("path")
+    }
+}
+
+impl From<QueryRejection> for ApiError {
+    fn from(rejection: QueryRejection) -> Self {
+        ApiError::new(StatusCode::BAD_REQUEST, "bad_query", rejection.body_text())
+            .with_field("query")
+    }
+}
+
+/// A 405 from the router, in our body (the router adds `Allow`).
+pub async fn method_not_allowed(method: axum::http::Method) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!("method {method} is not allowed on this route (see the `Allow` header)"),
+    )
+}
+
+/// A route that does not exist, in our body.
+pub async fn no_route(uri: axum::http::Uri) -> ApiError {
+    ApiError::not_found(format!("no route for `{}`", uri.path()))
+}
+
+/// A handler that panicked (`CatchPanicLayer`): an opaque 500 in our body; the panic message
+/// goes to the log only.
+pub fn panicked(panic: Box<dyn std::any::Any + Send + 'static>) -> Response {
+    let detail = panic
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| panic.downcast_ref::<&str>().copied())
+        .unwrap_or("a panic without a message");
+    ApiError::internal(format!("handler panicked: {detail}")).into_response()
+}
+
+/// An error response with any body: the status's headers (`Retry-After` on 429 and 503,
+/// `WWW-Authenticate` on 401) are added here, so no error path can forget them.
+pub fn error_response(status: StatusCode, body: impl Serialize) -> Response {
+    let mut response = (status, axum::Json(body)).into_response();
+    if matches!(
+        status,
+        StatusCode::TOO_MANY_REQUESTS | StatusCode::SERVICE_UNAVAILABLE
+    ) {
+        response
+            .headers_mut()
+            .insert(axum::http::header::RETRY_AFTER, retry_after());
+    }
+    if status == StatusCode::UNAUTHORIZED {
+        // RFC 6750 §3: a 401 names the scheme it expects.
+        response.headers_mut().insert(
+            axum::http::header::WWW_AUTHENTICATE,
+            axum::http::HeaderValue::from_static("Bearer realm=\"htsched\""),
+        );
+    }
+    response
 }
 
 /// The pause every 429 and 503 asks for, in seconds: the caps behind them (sessions, the
@@ -185,3 +239,43 @@ pub fn retry_after() -> axum::http::HeaderValue {
 
 /// Result alias for handlers.
 pub type ApiResult<T> = Result<T, ApiError>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use http_body_util::BodyExt;
+
+    #[tokio::test]
+    async fn a_panic_becomes_an_opaque_500_in_the_error_shape() {
+        for payload in [
+            Box::new("index out of bounds") as Box<dyn std::any::Any + Send>,
+            Box::new(String::from("secret detail")),
+            Box::new(42_u8),
+        ] {
+            let response = panicked(payload);
+            assert_eq!(response.status(), StatusCode::INTERNAL_SERVER_ERROR);
+            let bytes = response.into_body().collect().await.unwrap().to_bytes();
+            let body: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+            assert_eq!(body["error"]["code"], "internal", "{body}");
+            assert_eq!(body["error"]["message"], "internal server error", "{body}");
+        }
+    }
+
+    #[test]
+    fn every_json_failure_kind_has_one_status() {
+        let error = |kind| {
+            ApiError::from(JsonError {
+                kind,
+                message: String::new(),
+                field: None,
+            })
+        };
+        assert_eq!(error(JsonErrorKind::Syntax).status, StatusCode::BAD_REQUEST);
+        assert_eq!(
+            error(JsonErrorKind::NonFinite).status,
+            StatusCode::UNPROCESSABLE_ENTITY
+        );
+        assert_eq!(error(JsonErrorKind::NonFinite).code, "invalid_input");
+        assert_eq!(error(JsonErrorKind::Shape).code, "invalid_json");
+    }
+}

@@ -1,17 +1,204 @@
-//! A JSON extractor whose rejections come back in our own error body (axum
-//! `examples/error-handling`).
+//! The one place where requests are read (issue 9, "one HTTP layer"): the content type, the
+//! body under the router's `DefaultBodyLimit`, strict JSON decoding ([`crate::json`]), and the
+//! path and query extractors. Every rejection leaves as an [`ApiError`] through the one mapping
+//! in `api/error.rs`, so every route classifies the same input the same way:
+//!
+//! - no `Content-Type`, or another than `application/json` (or `application/*+json`; NDJSON
+//!   where a route streams): 415 `unsupported_media_type`;
+//! - not JSON (syntax, `NaN`, trailing characters): 400 `malformed_json`;
+//! - a number outside the f64 range (`1e400`): 422 `invalid_input`;
+//! - JSON of the wrong shape (a wrong type, an array where an object is expected, a duplicate
+//!   key, an unknown field): 422 `invalid_json`, with `field` the JSON path.
 
-use axum::extract::FromRequest;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use axum::body::Bytes;
+use axum::extract::{FromRequest, FromRequestParts, Request};
+use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
+use serde::de::DeserializeOwned;
 
 use crate::api::ApiError;
 
-#[derive(FromRequest)]
-#[from_request(via(axum::Json), rejection(ApiError))]
+/// A JSON response (the request side is [`decode`], which is strict).
 pub struct Json<T>(pub T);
 
 impl<T: serde::Serialize> IntoResponse for Json<T> {
     fn into_response(self) -> Response {
         axum::Json(self.0).into_response()
+    }
+}
+
+/// axum's `Path`, rejected in our error body (an undecodable segment such as `%FF` is a 400
+/// `bad_path`).
+#[derive(FromRequestParts)]
+#[from_request(via(axum::extract::Path), rejection(ApiError))]
+pub struct Path<T>(pub T);
+
+/// axum's `Query`, rejected in our error body (400 `bad_query`).
+#[derive(FromRequestParts)]
+#[from_request(via(axum::extract::Query), rejection(ApiError))]
+pub struct Query<T>(pub T);
+
+/// The content types a body may declare; anything else is a 415.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BodyKind {
+    Json,
+    Ndjson,
+}
+
+/// The media type of `headers`, lower-cased and without parameters (`""` when absent).
+fn media_type(headers: &HeaderMap) -> String {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split(';').next())
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase()
+}
+
+/// Whether the request declares an NDJSON body (`application/x-ndjson` or `application/jsonl`).
+pub fn is_ndjson(headers: &HeaderMap) -> bool {
+    matches!(
+        media_type(headers).as_str(),
+        "application/x-ndjson" | "application/jsonl"
+    )
+}
+
+/// Check the declared content type: JSON always, NDJSON where the route streams. A missing
+/// content type is refused like a wrong one, on every route.
+pub fn body_kind(headers: &HeaderMap, allow_ndjson: bool) -> Result<BodyKind, ApiError> {
+    let media = media_type(headers);
+    let json = media == "application/json"
+        || (media.starts_with("application/") && media.ends_with("+json"));
+    if json {
+        return Ok(BodyKind::Json);
+    }
+    if allow_ndjson && is_ndjson(headers) {
+        return Ok(BodyKind::Ndjson);
+    }
+    let expected = if allow_ndjson {
+        "`application/json` or `application/x-ndjson`"
+    } else {
+        "`application/json`"
+    };
+    let got = match headers
+        .get(header::CONTENT_TYPE)
+        .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned())
+    {
+        None => "none".to_owned(),
+        Some(value) => format!("`{value}`"),
+    };
+    Err(ApiError::new(
+        StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        "unsupported_media_type",
+        format!("expected Content-Type {expected}, got {got}"),
+    )
+    .with_field("content-type"))
+}
+
+/// Read the whole body under the router's `DefaultBodyLimit` (413 `body_too_large` past it).
+pub async fn read_body(request: Request) -> Result<Bytes, ApiError> {
+    Bytes::from_request(request, &())
+        .await
+        .map_err(ApiError::from)
+}
+
+/// Check the content type (JSON only) and read the body.
+pub async fn json_body(request: Request) -> Result<Bytes, ApiError> {
+    body_kind(request.headers(), false)?;
+    read_body(request).await
+}
+
+/// Decode `bytes` strictly as `T` (see the module header for the classification).
+pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    crate::json::from_slice(bytes).map_err(ApiError::from)
+}
+
+/// Bodies (or NDJSON lines) above this size are decoded on the blocking pool. Measured
+/// (docs/online-api.md): a 4,096-row tabular batch is ~100 KB and costs well over 1 ms of
+/// parsing, a handful of rows a few microseconds, for which a thread hop would cost more.
+pub const BLOCKING_THRESHOLD_BYTES: usize = 16 * 1024;
+
+/// Run `work` on the blocking pool inside the caller's tracing span.
+pub async fn run_blocking<T: Send + 'static>(
+    work: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    let span = tracing::Span::current();
+    tokio::task::spawn_blocking(move || span.in_scope(work))
+        .await
+        .map_err(ApiError::internal)?
+}
+
+/// [`decode`], on the blocking pool when the body is large.
+pub async fn decode_off_runtime<T: DeserializeOwned + Send + 'static>(
+    bytes: Bytes,
+) -> Result<T, ApiError> {
+    if bytes.len() > BLOCKING_THRESHOLD_BYTES {
+        run_blocking(move || decode(&bytes)).await
+    } else {
+        decode(&bytes)
+    }
+}
+
+/// Marks `Connection: close` on the answer to a request whose body was not read to its end: an
+/// early refusal (401, 404, 413, 415, 503, an NDJSON stream cut at a bad line) leaves the
+/// client's unread bytes on the socket, so the connection cannot be reused; saying so lets the
+/// client open a new one instead of finding this one reset.
+pub async fn close_unread_bodies(request: Request, next: axum::middleware::Next) -> Response {
+    use http_body::Body as _;
+    if request.body().is_end_stream() {
+        return next.run(request).await;
+    }
+    let finished = Arc::new(AtomicBool::new(false));
+    let (parts, body) = request.into_parts();
+    let body = axum::body::Body::new(WatchedBody {
+        inner: body,
+        finished: Arc::clone(&finished),
+    });
+    let mut response = next.run(Request::from_parts(parts, body)).await;
+    if !finished.load(Ordering::Relaxed) {
+        response.headers_mut().insert(
+            header::CONNECTION,
+            axum::http::HeaderValue::from_static("close"),
+        );
+    }
+    response
+}
+
+/// A request body that records whether it was read to its end.
+struct WatchedBody {
+    inner: axum::body::Body,
+    finished: Arc<AtomicBool>,
+}
+
+impl http_body::Body for WatchedBody {
+    type Data = Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<Bytes>, Self::Error>>> {
+        let polled = std::pin::Pin::new(&mut self.inner).poll_frame(cx);
+        let ended = match &polled {
+            std::task::Poll::Ready(None) => true,
+            std::task::Poll::Ready(Some(Ok(_))) => self.inner.is_end_stream(),
+            _ => false,
+        };
+        if ended {
+            self.finished.store(true, Ordering::Relaxed);
+        }
+        polled
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
     }
 }

@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::body::Body;
-use axum::extract::{Path, Request, State};
+use axum::extract::{Request, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use futures::StreamExt;
@@ -22,17 +22,16 @@ use serde::Serialize;
 use serde_json::Value;
 
 use crate::api::auth::Sessions;
-use crate::api::sessions::{body_kind, from_value, parse_json, read_body, BodyKind};
+use crate::api::error::error_response;
+use crate::api::extract::{
+    body_kind, decode, decode_off_runtime, json_body, read_body, run_blocking, BodyKind, Path,
+    BLOCKING_THRESHOLD_BYTES,
+};
 use crate::api::{ApiError, Json};
 use crate::online::{
     IngestOutcome, QSnapshot, Schedule, SessionHandle, SnapshotOutcome, TransitionBatch,
 };
 use crate::state::AppState;
-
-/// Bodies (or NDJSON lines) above this size are parsed and applied on the blocking pool. Measured
-/// (docs/online-api.md): a 4,096-row tabular batch is ~100 KB and costs well over 1 ms of parsing
-/// plus ingest, a handful of rows a few microseconds, for which a thread hop would cost more.
-const BLOCKING_THRESHOLD_BYTES: usize = 16 * 1024;
 
 /// Ingest transitions: a columnar JSON batch (validated whole) or an NDJSON stream (per line).
 #[utoipa::path(post, path = "/v1/sessions/{id}/transitions", tag = "sessions",
@@ -59,18 +58,18 @@ pub async fn post_transitions(
     request: Request,
 ) -> Result<Response, ApiError> {
     let handle = sessions.get(&id)?;
-    match body_kind(&request, true)? {
+    match body_kind(request.headers(), true)? {
         BodyKind::Json => {
             let bytes = read_body(request).await?;
             let outcome = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
                 let handle = handle.clone();
                 run_blocking(move || {
-                    let batch: TransitionBatch = parse_json(&bytes)?;
+                    let batch: TransitionBatch = decode(&bytes)?;
                     Ok(handle.ingest(batch)?)
                 })
                 .await?
             } else {
-                let batch: TransitionBatch = parse_json(&bytes)?;
+                let batch: TransitionBatch = decode(&bytes)?;
                 handle.ingest(batch)?
             };
             record(&state, &sessions, &id, &outcome);
@@ -78,16 +77,6 @@ pub async fn post_transitions(
         }
         BodyKind::Ndjson => Ok(ingest_ndjson(state, sessions, handle, request.into_body()).await),
     }
-}
-
-/// Run `work` on the blocking pool inside the caller's tracing span.
-async fn run_blocking<T: Send + 'static>(
-    work: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
-) -> Result<T, ApiError> {
-    let span = tracing::Span::current();
-    tokio::task::spawn_blocking(move || span.in_scope(work))
-        .await
-        .map_err(ApiError::internal)?
 }
 
 fn record(state: &AppState, sessions: &Sessions, id: &str, outcome: &IngestOutcome) {
@@ -186,14 +175,7 @@ async fn ingest_ndjson(
                 applied_transitions: progress.accepted,
             },
         };
-        let mut response = (error.status, axum::Json(body)).into_response();
-        if error.status == StatusCode::SERVICE_UNAVAILABLE {
-            response.headers_mut().insert(
-                axum::http::header::RETRY_AFTER,
-                crate::api::error::retry_after(),
-            );
-        }
-        response
+        error_response(error.status, body)
     };
     loop {
         let next = tokio::select! {
@@ -318,21 +300,23 @@ async fn apply_line(
     Ok(())
 }
 
-/// A line is a columnar batch when its `r` is an array; otherwise it is one transition
-/// (`{t?, s, a, r, s_next}` or the vector form), turned into a batch of one by wrapping every
-/// value in a one-element array, so both forms go through the same validation.
+/// A line is a columnar batch when its `r` is an array, decoded straight into the typed
+/// columns; otherwise it is one transition (`{t?, s, a, r, s_next}` or the vector form), turned
+/// into a batch of one by wrapping every value in a one-element array, so both forms go through
+/// the same validation (and name fields as `r[0]`). Both are strict: an object, no key twice.
 pub(crate) fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
-    let value: Value = parse_json(line)?;
+    if crate::json::top_level_is_array(line, "r") == Some(true) {
+        return decode(line);
+    }
+    let value: Value = decode(line)?;
     let Value::Object(object) = value else {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             "invalid_json",
-            "an NDJSON line must be a JSON object (a batch or one transition)",
+            "an NDJSON line must be a JSON object (a batch or one transition), not an array or \
+             a scalar",
         ));
     };
-    if matches!(object.get("r"), Some(Value::Array(_))) {
-        return from_value(Value::Object(object));
-    }
     // A single transition's snapshot is an object, not a column: it is not wrapped.
     let wrapped = object
         .into_iter()
@@ -344,7 +328,7 @@ pub(crate) fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
             }
         })
         .collect();
-    from_value(Value::Object(wrapped))
+    crate::json::from_value(Value::Object(wrapped)).map_err(ApiError::from)
 }
 
 /// Record a Q snapshot: `{t?, q: [[..]]}` (B×A) or `{t?, candidates: [[..]]}` (ragged).
@@ -366,13 +350,8 @@ pub async fn post_q_snapshot(
     request: Request,
 ) -> Result<Json<SnapshotOutcome>, ApiError> {
     let handle = sessions.get(&id)?;
-    body_kind(&request, false)?;
-    let bytes = read_body(request).await?;
-    let snapshot: QSnapshot = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
-        run_blocking(move || parse_json(&bytes)).await?
-    } else {
-        parse_json(&bytes)?
-    };
+    let bytes = json_body(request).await?;
+    let snapshot: QSnapshot = decode_off_runtime(bytes).await?;
     let outcome = handle.q_snapshot(snapshot)?;
     let series = sessions.series(&id);
     state.metrics.record_schedule(&series, &outcome.schedule);

@@ -55,19 +55,6 @@ fn is_probe(path: &str) -> bool {
     matches!(path, "/healthz" | "/readyz")
 }
 
-fn is_ndjson(request: &Request) -> bool {
-    request
-        .headers()
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.split(';').next())
-        .map(|m| {
-            let m = m.trim().to_ascii_lowercase();
-            m == "application/x-ndjson" || m == "application/jsonl"
-        })
-        .unwrap_or(false)
-}
-
 /// The middleware (see the module header).
 pub async fn request_limits(
     State(limits): State<Arc<RequestLimits>>,
@@ -94,7 +81,7 @@ pub async fn request_limits(
         }
     };
     // NDJSON streams have their idle timeout; an empty body (most GETs) has nothing to time.
-    if is_ndjson(&request) || request.body().is_end_stream() {
+    if crate::api::extract::is_ndjson(request.headers()) || request.body().is_end_stream() {
         return next.run(request).await;
     }
     let timed_out = Arc::new(AtomicBool::new(false));

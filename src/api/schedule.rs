@@ -8,16 +8,16 @@ use std::convert::Infallible;
 use std::fmt::Write as _;
 use std::time::Duration;
 
-use axum::extract::rejection::QueryRejection;
-use axum::extract::{Path, Query, State};
-use axum::http::{header, StatusCode};
+use axum::extract::State;
+use axum::http::{header, Method, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use futures::{Stream, StreamExt};
+use futures::StreamExt;
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use crate::api::auth::Sessions;
+use crate::api::extract::{Path, Query};
 use crate::api::{ApiError, Json};
 use crate::online::{HistoryEntry, Schedule};
 use crate::state::AppState;
@@ -36,10 +36,6 @@ pub struct ScheduleQuery {
     pub wait_ms: Option<u64>,
 }
 
-fn query_error(rejection: QueryRejection) -> ApiError {
-    ApiError::bad_request(rejection.body_text()).with_field("query")
-}
-
 /// The current schedule; with `after_version=N` wait until a version > N exists or `wait_ms`
 /// elapses (then answer the current schedule; the client compares `version`).
 #[utoipa::path(get, path = "/v1/sessions/{id}/schedule", tag = "sessions",
@@ -53,9 +49,8 @@ pub async fn get_schedule(
     State(state): State<AppState>,
     sessions: Sessions,
     Path(id): Path<String>,
-    query: Result<Query<ScheduleQuery>, QueryRejection>,
+    Query(query): Query<ScheduleQuery>,
 ) -> Result<Json<Schedule>, ApiError> {
-    let Query(query) = query.map_err(query_error)?;
     let handle = sessions.get(&id)?;
     let Some(after) = query.after_version else {
         return Ok(Json(handle.schedule()));
@@ -100,7 +95,9 @@ fn gone(id: &str) -> ApiError {
 }
 
 /// Server-Sent Events: one `schedule` event per applied update (id = version), the current
-/// schedule first; the stream ends when the session is deleted.
+/// schedule first; the stream ends when the session is deleted. A `HEAD` answers the
+/// stream's headers with `Content-Length: 0` (axum routes `HEAD` to this `GET` handler; without
+/// a length, a client that reads the answer's body waited on the endless stream).
 #[utoipa::path(get, path = "/v1/sessions/{id}/schedule/stream", tag = "sessions",
     params(("id" = String, Path, description = "session id")),
     responses(
@@ -109,10 +106,21 @@ fn gone(id: &str) -> ApiError {
     ))]
 pub async fn schedule_stream(
     State(state): State<AppState>,
+    method: Method,
     sessions: Sessions,
     Path(id): Path<String>,
-) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
+) -> Result<Response, ApiError> {
     let handle = sessions.get(&id)?;
+    if method == Method::HEAD {
+        return Ok((
+            [
+                (header::CONTENT_TYPE, "text/event-stream"),
+                (header::CACHE_CONTROL, "no-cache"),
+            ],
+            axum::body::Body::empty(),
+        )
+            .into_response());
+    }
     let mut receiver = handle.subscribe();
     receiver.borrow_and_update();
     let first = handle.schedule();
@@ -133,7 +141,7 @@ pub async fn schedule_stream(
         async move {
             if let Some(first) = cursor.first.take() {
                 cursor.last_version = Some(first.version);
-                return Some((Ok(schedule_event(&first)), cursor));
+                return Some((Ok::<Event, Infallible>(schedule_event(&first)), cursor));
             }
             loop {
                 tokio::select! {
@@ -157,7 +165,9 @@ pub async fn schedule_stream(
     // The stream ends when the server stops, so a graceful shutdown does not wait on it.
     let shutdown = state.shutdown.clone();
     let stream = stream.take_until(async move { shutdown.wait().await });
-    Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+    Ok(Sse::new(stream)
+        .keep_alive(KeepAlive::default())
+        .into_response())
 }
 
 fn schedule_event(schedule: &Schedule) -> Event {
@@ -194,9 +204,8 @@ pub struct HistoryResponse {
 pub async fn get_history(
     sessions: Sessions,
     Path(id): Path<String>,
-    query: Result<Query<HistoryQuery>, QueryRejection>,
+    Query(query): Query<HistoryQuery>,
 ) -> Result<Response, ApiError> {
-    let Query(query) = query.map_err(query_error)?;
     let handle = sessions.get(&id)?;
     match query.format.as_deref().unwrap_or("json") {
         "json" => Ok(Json(HistoryResponse {

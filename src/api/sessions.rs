@@ -2,20 +2,17 @@
 //!
 //! The per-session resources live in sibling modules: [`crate::api::ingest`] (transitions and
 //! Q snapshots) and [`crate::api::schedule`] (schedule, long-poll, Server-Sent Events, history).
-//! Request bodies are parsed here with [`parse_json`] rather than axum's `Json`, so that every
-//! rejection names the JSON path at fault (`r[3]`, `config.w2`) in our own error body.
+//! Bodies are read and decoded by [`crate::api::extract`], like on every route.
 
-use axum::body::Bytes;
-use axum::extract::{FromRequest, Path, Request, State};
+use axum::extract::{Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
-use serde::de::DeserializeOwned;
 use serde::Serialize;
-use serde_json::error::Category;
 use utoipa::ToSchema;
 use utoipa_axum::{router::OpenApiRouter, routes};
 
 use crate::api::auth::Sessions;
+use crate::api::extract::{decode, json_body, Path};
 use crate::api::{ApiError, Json};
 use crate::online::{CreateSession, OnlineError, SessionConfig, SessionSummary};
 use crate::state::AppState;
@@ -29,116 +26,6 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(crate::api::schedule::get_schedule))
         .routes(routes!(crate::api::schedule::schedule_stream))
         .routes(routes!(crate::api::schedule::get_history))
-}
-
-/// Read the whole body under the router's `DefaultBodyLimit` (413 in our error body past it).
-pub(crate) async fn read_body(request: Request) -> Result<Bytes, ApiError> {
-    Bytes::from_request(request, &())
-        .await
-        .map_err(|rejection| {
-            let status = rejection.status();
-            if status == StatusCode::PAYLOAD_TOO_LARGE {
-                ApiError::new(
-                    status,
-                    "body_too_large",
-                    "request body is larger than `limits.max_body_bytes`",
-                )
-            } else {
-                ApiError::new(status, "bad_body", rejection.body_text())
-            }
-        })
-}
-
-/// Deserialise `bytes` as `T`, turning every failure into an [`ApiError`] whose `field` is the
-/// JSON path at fault: malformed JSON (including `NaN` tokens) is a 400, a well-formed document
-/// of the wrong shape a 422, and a number outside the f64 range (`1e400`, which would be ±inf)
-/// a 422 `invalid_input`, since the service never accepts non-finite values.
-pub(crate) fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
-    let mut deserializer = serde_json::Deserializer::from_slice(bytes);
-    let value = serde_path_to_error::deserialize(&mut deserializer).map_err(json_error)?;
-    deserializer
-        .end()
-        .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "malformed_json", e.to_string()))?;
-    Ok(value)
-}
-
-/// Like [`parse_json`] for an already parsed value (NDJSON lines).
-pub(crate) fn from_value<T: DeserializeOwned>(value: serde_json::Value) -> Result<T, ApiError> {
-    serde_path_to_error::deserialize(value).map_err(json_error)
-}
-
-pub(crate) fn json_error(error: serde_path_to_error::Error<serde_json::Error>) -> ApiError {
-    let path = error.path().to_string();
-    let field = (path != ".").then_some(path);
-    let inner = error.inner();
-    let at = field
-        .as_deref()
-        .map(|f| format!(" at `{f}`"))
-        .unwrap_or_default();
-    let api = match inner.classify() {
-        Category::Data => ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "invalid_json",
-            format!("invalid JSON value{at}: {inner}"),
-        ),
-        Category::Syntax if inner.to_string().starts_with("number out of range") => ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "invalid_input",
-            format!("non-finite number{at} (outside the f64 range): {inner}"),
-        ),
-        Category::Syntax | Category::Eof | Category::Io => ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "malformed_json",
-            format!("malformed JSON{at}: {inner}"),
-        ),
-    };
-    match field {
-        Some(field) => api.with_field(field),
-        None => api,
-    }
-}
-
-/// The content types a body may declare; anything else is a 415.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum BodyKind {
-    Json,
-    Ndjson,
-}
-
-pub(crate) fn body_kind(request: &Request, allow_ndjson: bool) -> Result<BodyKind, ApiError> {
-    let content_type = request
-        .headers()
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
-    let media = content_type
-        .split(';')
-        .next()
-        .unwrap_or("")
-        .trim()
-        .to_ascii_lowercase();
-    match media.as_str() {
-        "application/json" => Ok(BodyKind::Json),
-        "application/x-ndjson" | "application/jsonl" if allow_ndjson => Ok(BodyKind::Ndjson),
-        _ => {
-            let expected = if allow_ndjson {
-                "`application/json` or `application/x-ndjson`"
-            } else {
-                "`application/json`"
-            };
-            let got = if content_type.is_empty() {
-                "none".to_owned()
-            } else {
-                format!("`{content_type}`")
-            };
-            Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_media_type",
-                format!("expected Content-Type {expected}, got {got}"),
-            )
-            .with_field("content-type"))
-        }
-    }
 }
 
 /// The core reports every cap as `LimitExceeded`, which the shared mapping sends as 429. Only the
@@ -188,14 +75,14 @@ pub async fn create_session(
     sessions: Sessions,
     request: Request,
 ) -> Result<Response, ApiError> {
-    body_kind(&request, false)?;
-    let bytes = read_body(request).await?;
+    let bytes = json_body(request).await?;
     let create: CreateSession = if bytes.iter().all(u8::is_ascii_whitespace) {
         CreateSession::default()
     } else {
-        // A well-formed body of the wrong shape is a bad config here (400, field named).
-        parse_json(&bytes).map_err(|mut e| {
-            if e.status == StatusCode::UNPROCESSABLE_ENTITY {
+        // A well-formed body of the wrong shape is a bad config here (400, field named); a
+        // non-finite number stays the 422 `invalid_input` it is on every route.
+        decode(&bytes).map_err(|mut e| {
+            if e.code == "invalid_json" {
                 e.status = StatusCode::BAD_REQUEST;
                 e.code = "invalid_config";
             }

@@ -452,3 +452,113 @@ mod tests {
         }
     }
 }
+
+impl PathInput {
+    /// Decode a path JSON strictly ([`crate::json`]: objects where objects are expected, no
+    /// duplicate keys), naming the JSON path of the first error; only shapes are checked here,
+    /// [`super::assess`] validates the values.
+    pub fn from_json(bytes: &[u8]) -> Result<PathInput, crate::json::JsonError> {
+        crate::json::from_slice(bytes).map_err(|mut error| {
+            if error.kind == crate::json::JsonErrorKind::Shape {
+                if let Some((deeper, why)) =
+                    locate_data_error(bytes, error.field.as_deref().unwrap_or("."))
+                {
+                    error.message = format!("invalid JSON value at `{deeper}`: {why}");
+                    error.field = Some(deeper);
+                }
+            }
+            error.message = format!("invalid path JSON: {}", error.message);
+            error
+        })
+    }
+}
+
+/// The knots of either path kind, for locating errors inside them.
+#[derive(Deserialize)]
+struct KnotsProbe {
+    #[allow(dead_code)]
+    knots: Vec<KnotInput>,
+}
+
+/// Serde buffers internally tagged (`path.kind`) and untagged (`transitions`) enums before it
+/// decodes them, so a type error inside is reported at the enum, not at the value. Decode that
+/// part again on its own to find the exact element; returns the deeper
+/// path and the reason, or `None` if nothing deeper is found. Runs only on a refused body.
+fn locate_data_error(bytes: &[u8], path: &str) -> Option<(String, String)> {
+    let root: serde_json::Value = serde_json::from_slice(bytes).ok()?;
+    let mut path = path.to_owned();
+    let mut found = None;
+    // Each round goes one enum deeper: `path` → `path.knots[k].transitions` → the element.
+    // Transitions are decoded in the layout their first entry shows (a number: dense).
+    for _ in 0..3 {
+        let value = navigate(&root, &path)?;
+        let last = path.rsplit('.').next().unwrap_or("");
+        let error: Option<serde_path_to_error::Error<serde_json::Error>> = if path == "path" {
+            serde_path_to_error::deserialize::<_, KnotsProbe>(crate::json::Strict(value)).err()
+        } else if last.starts_with("transitions") && !last.contains('[') {
+            // Sparse rows hold `[s', p]` pairs where dense rows hold numbers: the first entry
+            // that is either tells which layout was meant.
+            let looks_sparse = value
+                .as_array()
+                .into_iter()
+                .flatten()
+                .flat_map(|state| state.as_array().into_iter().flatten())
+                .flat_map(|row| row.as_array().into_iter().flatten())
+                .find(|entry| entry.is_number() || entry.is_array())
+                .is_some_and(serde_json::Value::is_array);
+            if looks_sparse {
+                serde_path_to_error::deserialize::<_, Vec<Vec<Vec<(usize, f64)>>>>(value).err()
+            } else {
+                serde_path_to_error::deserialize::<_, Vec<Vec<Vec<f64>>>>(value).err()
+            }
+        } else {
+            None
+        };
+        let Some(best) = error else {
+            break;
+        };
+        let sub = best.path().to_string();
+        if sub == "." {
+            break;
+        }
+        path = if sub.starts_with('[') {
+            format!("{path}{sub}")
+        } else {
+            format!("{path}.{sub}")
+        };
+        found = Some((path.clone(), best.into_inner().to_string()));
+    }
+    found
+}
+
+/// The value at a serde_path_to_error path such as `path.knots[0].rewards[1]`.
+fn navigate<'a>(root: &'a serde_json::Value, path: &str) -> Option<&'a serde_json::Value> {
+    let mut value = root;
+    for part in path.split('.') {
+        let (name, indices) = match part.split_once('[') {
+            Some((name, rest)) => (name, Some(rest)),
+            None => (part, None),
+        };
+        if !name.is_empty() {
+            value = value.get(name)?;
+        }
+        if let Some(indices) = indices {
+            for index in indices.trim_end_matches(']').split("][") {
+                value = value.get(index.parse::<usize>().ok()?)?;
+            }
+        }
+    }
+    Some(value)
+}
+
+#[cfg(test)]
+mod json_tests {
+    use super::*;
+
+    #[test]
+    fn navigation_follows_names_and_indices() {
+        let root = serde_json::json!({"a": {"b": [[1, 2], [3, {"c": 4}]]}});
+        assert_eq!(navigate(&root, "a.b[1][1].c"), Some(&serde_json::json!(4)));
+        assert_eq!(navigate(&root, "a.b[2]"), None);
+    }
+}

@@ -200,7 +200,8 @@ impl TryFrom<serde_json::Value> for Features {
             serde_json::Value::String(name) => Err(format!(
                 "unknown features `{name}`: expected \"tabular\", {{\"tabular\": {{..}}}} or {{\"vector\": {{\"dim\": m, ..}}}}"
             )),
-            other => match serde_json::from_value::<FeaturesTagged>(other) {
+            // Strict like the rest of the body: objects where objects are expected.
+            other => match crate::json::from_value::<FeaturesTagged>(other) {
                 Ok(FeaturesTagged::Tabular(t)) => Ok(Features::Tabular(t)),
                 Ok(FeaturesTagged::Vector(v)) => Ok(Features::Vector(v)),
                 Err(e) => Err(format!("invalid features: {e}")),

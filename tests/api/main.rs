@@ -7,6 +7,7 @@ mod common;
 mod auth;
 mod certificate_limits;
 mod helpers;
+mod http_layer;
 mod ingest;
 mod limits;
 mod proto;
