@@ -44,6 +44,7 @@ pub fn router(state: AppState) -> Router {
     let mut openapi = openapi;
     api::auth::document(&mut openapi);
     api::limits::document(&mut openapi);
+    api::error::document(&mut openapi);
     let openapi = Arc::new(openapi);
     let body_limit = state.config.limits.max_body_bytes;
     routes

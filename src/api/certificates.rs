@@ -435,14 +435,25 @@ pub async fn certificate_report(
 #[into_params(parameter_in = Query)]
 pub struct RingQuery {
     /// `length`, `curvature` or `kink` (default `kink`).
-    #[param(value_type = Option<String>)]
+    #[param(value_type = Option<RingRegimeName>, inline)]
     pub regime: Option<String>,
     /// States on the ring (3–400, default 20).
-    #[param(value_type = Option<u32>)]
+    #[param(value_type = Option<u32>, minimum = 3, maximum = 400)]
     pub n: Option<String>,
     /// Knots along τ (2–201, default 101; n²·3·k ≤ 4e6).
-    #[param(value_type = Option<u32>)]
+    #[param(value_type = Option<u32>, minimum = 2, maximum = 201)]
     pub k: Option<String>,
+}
+
+// For the document only: the query keeps a `String`, so a bad regime is a 400 naming `regime`.
+/// The regime of the ring example.
+#[derive(ToSchema)]
+#[schema(rename_all = "lowercase")]
+#[allow(dead_code)]
+pub enum RingRegimeName {
+    Length,
+    Curvature,
+    Kink,
 }
 
 fn parse_count(

@@ -240,6 +240,70 @@ pub fn retry_after() -> axum::http::HeaderValue {
 /// Result alias for handlers.
 pub type ApiResult<T> = Result<T, ApiError>;
 
+/// The error body as the OpenAPI document shows it (`ErrorBody` above is what is sent).
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+pub struct ErrorResponse {
+    error: ErrorObject,
+}
+
+/// `{code, message, field?}`; an NDJSON stream that ended at a bad line adds where it stopped.
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)]
+pub struct ErrorObject {
+    /// A stable machine code (`invalid_input`, `session_not_found`, …).
+    code: String,
+    message: String,
+    /// The JSON path (`r[3]`, `config.w2`), header or parameter at fault.
+    field: Option<String>,
+    /// NDJSON only: the 1-based line that failed.
+    line: Option<u64>,
+    /// NDJSON only: non-empty lines before it, applied (they stay applied).
+    applied_lines: Option<u64>,
+    /// NDJSON only: transitions in those lines.
+    applied_transitions: Option<u64>,
+}
+
+/// Give every 4xx and 5xx response of the document the error body's schema (run after the
+/// other `document` passes, which add 401, 408 and 503).
+pub fn document(openapi: &mut utoipa::openapi::OpenApi) {
+    use utoipa::openapi::{ContentBuilder, Ref, RefOr};
+    use utoipa::{PartialSchema, ToSchema};
+    let schemas = &mut openapi
+        .components
+        .get_or_insert_with(Default::default)
+        .schemas;
+    schemas.insert(ErrorResponse::name().into_owned(), ErrorResponse::schema());
+    schemas.insert(ErrorObject::name().into_owned(), ErrorObject::schema());
+    for item in openapi.paths.paths.values_mut() {
+        let operations = [
+            &mut item.get,
+            &mut item.post,
+            &mut item.delete,
+            &mut item.put,
+            &mut item.head,
+            &mut item.patch,
+        ];
+        for operation in operations.into_iter().flatten() {
+            for (status, response) in operation.responses.responses.iter_mut() {
+                let RefOr::T(response) = response else {
+                    continue;
+                };
+                if !(status.starts_with('4') || status.starts_with('5')) {
+                    continue;
+                }
+                response.content.clear();
+                response.content.insert(
+                    "application/json".into(),
+                    ContentBuilder::new()
+                        .schema(Some(Ref::from_schema_name(ErrorResponse::name())))
+                        .build(),
+                );
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

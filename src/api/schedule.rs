@@ -182,7 +182,19 @@ fn schedule_event(schedule: &Schedule) -> Event {
 #[into_params(parameter_in = Query)]
 pub struct HistoryQuery {
     /// `json` (default) or `csv`.
+    #[param(value_type = Option<HistoryFormat>, inline)]
     pub format: Option<String>,
+}
+
+// For the document only: the query keeps a `String`, so an unknown format is a 400 naming
+// `format` rather than a generic query error.
+/// `json` (default) or `csv`.
+#[derive(ToSchema)]
+#[schema(rename_all = "lowercase")]
+#[allow(dead_code)]
+pub enum HistoryFormat {
+    Json,
+    Csv,
 }
 
 /// `GET /v1/sessions/{id}/history` as JSON.
@@ -196,8 +208,11 @@ pub struct HistoryResponse {
 #[utoipa::path(get, path = "/v1/sessions/{id}/history", tag = "sessions",
     params(("id" = String, Path, description = "session id"), HistoryQuery),
     responses(
-        (status = 200, description = "`{id, entries: [schedule + {tick, applied}]}`", body = HistoryResponse),
-        (status = 200, description = "CSV, one row per tick, header first", content_type = "text/csv"),
+        (status = 200, description = "JSON `{id, entries: [schedule + {tick, applied}]}` (default), or with `format=csv` CSV, one row per tick, header first",
+            content(
+                (HistoryResponse = "application/json"),
+                (String = "text/csv"),
+            )),
         (status = 400, description = "unknown format"),
         (status = 404, description = "unknown session"),
     ))]

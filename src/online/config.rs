@@ -235,17 +235,23 @@ macro_rules! config_fields {
             /// M: transitions sampled (with replacement, seeded) from the recent window; 0 = all
             /// eligible keys. Default 256, and 0 under the `tracking` preset.
             #[serde(default, skip_serializing_if = "Option::is_none")]
+            #[schema(minimum = 0, maximum = 1_000_000)]
             pub minibatch: Option<u64>,
             /// Bounds on η, ν and λ. Omitted, they are derived from the base (see `derive_bounds`).
             #[serde(default, skip_serializing_if = "Option::is_none")]
+            #[schema(minimum = 0.0)]
             pub eta_min: Option<f64>,
             #[serde(default, skip_serializing_if = "Option::is_none")]
+            #[schema(minimum = 0.0)]
             pub eta_max: Option<f64>,
             #[serde(default, skip_serializing_if = "Option::is_none")]
+            #[schema(minimum = 0.0)]
             pub nu_min: Option<f64>,
             #[serde(default, skip_serializing_if = "Option::is_none")]
+            #[schema(minimum = 0.0)]
             pub nu_max: Option<f64>,
             #[serde(default, skip_serializing_if = "Option::is_none")]
+            #[schema(minimum = 0.0)]
             pub lambda_max: Option<f64>,
             $( $(#[$doc])* #[serde(default, skip_serializing_if = "Option::is_none")] pub $name: Option<$ty>, )*
         }
@@ -303,56 +309,87 @@ macro_rules! config_fields {
 
 config_fields! {
     /// Reward/transition window length in steps.
+    #[schema(minimum = 1, maximum = 100_000_000)]
     w1: u64 = 5000,
     /// Curvature lag in steps (a positive multiple of `h`).
+    #[schema(minimum = 1, maximum = 1e10)]
     w2: u64 = 15000,
     /// Scheduler period: a tick at every positive multiple of `h`.
+    #[schema(minimum = 1, maximum = 100_000_000)]
     h: u64 = 1000,
     /// EMA coefficient β ∈ [0, 1).
+    #[schema(minimum = 0.0, exclusive_maximum = 1.0)]
     ema_beta: f64 = 0.9,
     /// Δ_hys > 0 in units of the smoothed (normalised, clipped) proxies.
+    #[schema(exclusive_minimum = 0.0)]
     hysteresis: f64 = 0.05,
     hysteresis_reference: HysteresisReference = HysteresisReference::LastApplied,
     /// Defined ticks whose raw mean is the `warmup` normaliser.
+    #[schema(minimum = 1, maximum = 1_000_000)]
     warmup_ticks: u64 = 20,
     /// Floor on every normaliser (warm-up mean, running mean, running std).
+    #[schema(exclusive_minimum = 0.0)]
     warmup_floor: f64 = 1e-3,
     /// Smoothed proxies are clipped to [0, clip_max] after normalisation.
+    #[schema(exclusive_minimum = 0.0)]
     clip_max: f64 = 10.0,
     /// N: a key is eligible only with ≥ N samples in both windows.
+    #[schema(minimum = 1)]
     min_samples: u64 = 8,
     seed: u64 = 0,
+    #[schema(minimum = 0.0)]
     lipschitz_scale: f64 = 1.0,
+    #[schema(minimum = 0.0)]
     gap_epsilon: f64 = 0.01,
+    #[schema(exclusive_minimum = 0.0)]
     delta: f64 = 1e-3,
     /// Quantile level for `key_aggregate = quantile`.
+    #[schema(minimum = 0.0, maximum = 1.0)]
     key_quantile: f64 = 0.9,
     /// Quantile level for `gap_aggregate = quantile`.
+    #[schema(minimum = 0.0, maximum = 1.0)]
     gap_quantile: f64 = 0.1,
     eta_direction: EtaDirection = EtaDirection::Down,
+    #[schema(exclusive_minimum = 0.0)]
     eta0: f64 = 3e-4,
+    #[schema(exclusive_minimum = 0.0)]
     nu0: f64 = 5e-3,
+    #[schema(minimum = 0.0)]
     lambda0: f64 = 1e-4,
+    #[schema(minimum = 0.0)]
     alpha1: f64 = 1.0,
+    #[schema(minimum = 0.0)]
     alpha2: f64 = 1.0,
+    #[schema(minimum = 0.0)]
     beta1: f64 = 1.0,
+    #[schema(minimum = 0.0)]
     beta2: f64 = 0.01,
+    #[schema(minimum = 0.0)]
     c1: f64 = 1.0,
+    #[schema(minimum = 0.0)]
     c2: f64 = 1.0,
     depth0: u32 = 8,
     depth_max: u32 = 32,
     budget0: u32 = 64,
     budget_max: u32 = 1024,
+    #[schema(minimum = 0.0)]
     g1: f64 = 1.0,
+    #[schema(minimum = 0.0)]
     g2: f64 = 1.0,
+    #[schema(minimum = 0.0)]
     g3: f64 = 0.05,
     /// The trainer's discount; used only for the geometric load.
+    #[schema(minimum = 0.0, exclusive_maximum = 1.0)]
     gamma: f64 = 0.99,
     /// Regime label thresholds on the smoothed proxies (App. B rule of thumb).
+    #[schema(minimum = 0.0)]
     regime_pl: f64 = 0.1,
+    #[schema(minimum = 0.0)]
     regime_curv: f64 = 0.1,
+    #[schema(minimum = 0.0)]
     regime_kink: f64 = 0.5,
     /// Most transitions that may share one step (parallel environments); bounds the windows.
+    #[schema(minimum = 1, maximum = 1_000_000)]
     transitions_per_step: u64 = 1,
     /// `tracking`: the dead band on the smoothed drift evidence z̃ (in null standard
     /// deviations): the schedule leaves base when z̃ ≥ `drift_z_on` and returns when z̃ <
@@ -360,16 +397,20 @@ config_fields! {
     drift_z_on: f64 = 3.0,
     drift_z_off: f64 = 2.0,
     /// `tracking`: EMA coefficient of z and ρ over ticks.
+    #[schema(minimum = 0.0, exclusive_maximum = 1.0)]
     drift_beta: f64 = 0.7,
     /// `tracking`: η = κ·(4ρ̃)^{1/3} inside [eta_min, eta_max].
     kappa: f64 = 3.0,
     /// `tracking`: the default eta_max is `eta_range`·eta0 (the largest multiplier of η and B).
+    #[schema(minimum = 1.0, maximum = 1000.0)]
     eta_range: f64 = 4.0,
     /// `tracking`: the default eta_min is eta0/`eta_range_down`, the floor of the noise response
     /// (1: never below base).
+    #[schema(minimum = 1.0, maximum = 1000.0)]
     eta_range_down: f64 = 2.0,
     /// `tracking`: the dead band on the smoothed noise ratio k̃ (reward variance against each
     /// key's first-seen variance): above it η is multiplied by (noise_ratio_on/k̃)^{1/3}.
+    #[schema(minimum = 1.0)]
     noise_ratio_on: f64 = 2.0,
     /// `tracking`: η changes only when it moves by at least this relative amount.
     eta_hysteresis: f64 = 0.2,
@@ -377,10 +418,12 @@ config_fields! {
     /// form one cluster of the signal's variance (a trajectory crossing one cell of a continuous
     /// state is autocorrelated; 1 treats every transition as independent). A window holds
     /// w1/block_steps blocks, so keep it well below w1.
+    #[schema(minimum = 1, maximum = 1099511627776.0)]
     block_steps: u64 = 100,
     /// `tracking`: the schedule stays at base before this step — the trainer's own exploration
     /// phase (e.g. DQN's ε decay), when its changing policy moves every key's data. The signal
     /// is still computed and reported.
+    #[schema(minimum = 0, maximum = 4611686018427387904.0)]
     hold_steps: u64 = 0,
 }
 

@@ -63,7 +63,9 @@ pub struct TransitionBatch {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Vec<Object>>)]
     pub a: Option<serde_json::Value>,
+    /// Rewards: the one column every batch needs (the others depend on the features).
     #[serde(default)]
+    #[schema(required = true)]
     pub r: Vec<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub s_next: Option<Vec<u64>>,

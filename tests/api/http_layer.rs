@@ -414,3 +414,67 @@ async fn a_429_asks_for_a_pause_in_retry_after() {
     assert!(response.headers().contains_key("retry-after"));
     app.stop().await;
 }
+
+#[tokio::test]
+async fn the_openapi_document_has_every_answer_body_and_the_real_bounds() {
+    let app = spawn_app().await;
+    let document: Value = app
+        .client
+        .get(app.url("/v1/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    // The JSON 200 of the history sits beside its CSV form (two 200 entries collapsed to one).
+    let history = &document["paths"]["/v1/sessions/{id}/history"]["get"]["responses"]["200"];
+    assert_eq!(
+        history["content"]["application/json"]["schema"]["$ref"],
+        "#/components/schemas/HistoryResponse",
+        "{history}"
+    );
+    assert!(history["content"]["text/csv"].is_object(), "{history}");
+    // Every 4xx and 5xx response has the error body's schema.
+    let mut errors = 0;
+    for (path, item) in document["paths"].as_object().unwrap() {
+        for (method, operation) in item.as_object().unwrap() {
+            for (status, response) in operation["responses"].as_object().unwrap() {
+                if status.starts_with('4') || status.starts_with('5') {
+                    errors += 1;
+                    assert_eq!(
+                        response["content"]["application/json"]["schema"]["$ref"],
+                        "#/components/schemas/ErrorResponse",
+                        "{method} {path} {status}"
+                    );
+                }
+            }
+        }
+    }
+    assert!(errors > 30, "{errors}");
+    let schemas = &document["components"]["schemas"];
+    assert!(schemas["ErrorObject"]["properties"]["line"].is_object());
+    // The ingest body's one always-required column, and bounds of config and query fields.
+    let required = schemas["TransitionBatch"]["required"].as_array().unwrap();
+    assert!(required.contains(&json!("r")), "{required:?}");
+    let config = &schemas["SessionConfigInput"]["properties"];
+    assert_eq!(config["w1"]["maximum"], 100_000_000, "{}", config["w1"]);
+    assert_eq!(config["w1"]["minimum"], 1);
+    assert_eq!(
+        config["ema_beta"]["exclusiveMaximum"], 1,
+        "{}",
+        config["ema_beta"]
+    );
+    let ring = document["paths"]["/v1/examples/ring"]["get"]["parameters"]
+        .as_array()
+        .unwrap();
+    let n = ring.iter().find(|p| p["name"] == "n").unwrap();
+    assert_eq!(n["schema"]["maximum"], 400, "{n}");
+    let regime = ring.iter().find(|p| p["name"] == "regime").unwrap();
+    assert_eq!(
+        regime["schema"]["enum"],
+        json!(["length", "curvature", "kink"]),
+        "{regime}"
+    );
+    app.stop().await;
+}
