@@ -29,9 +29,12 @@ fn tabular_batches(n_batches: usize, seed: u64) -> Vec<TransitionBatch> {
         .map(|_| {
             let s: Vec<u64> = (0..BATCH).map(|_| rng.random_range(0..100)).collect();
             TransitionBatch {
-                a: Some(json!((0..BATCH)
-                    .map(|_| rng.random_range(0..4u64))
-                    .collect::<Vec<_>>())),
+                a: Some(
+                    json!((0..BATCH)
+                        .map(|_| rng.random_range(0..4u64))
+                        .collect::<Vec<_>>())
+                    .into(),
+                ),
                 r: (0..BATCH).map(|_| rng.random::<f64>()).collect(),
                 s_next: Some(
                     s.iter()

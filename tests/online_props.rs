@@ -117,7 +117,7 @@ proptest! {
             s.q_snapshot(QSnapshot { t: None, q: Some(vec![vec![0.0, *gap], vec![1.0, -1.0]]), candidates: None, weights: None }).unwrap();
             let out = s.ingest(TransitionBatch {
                 s: Some(states[idx.clone()].to_vec()),
-                a: Some(json!(states[idx.clone()].iter().map(|x| x % 2).collect::<Vec<_>>())),
+                a: Some(json!(states[idx.clone()].iter().map(|x| x % 2).collect::<Vec<_>>()).into()),
                 r: r[idx.clone()].to_vec(),
                 s_next: Some(states[idx.clone()].iter().map(|x| (x + 1) % 4).collect()),
                 ..TransitionBatch::default()
@@ -146,7 +146,7 @@ proptest! {
             let idx = chunk..chunk + 60;
             s.ingest(TransitionBatch {
                 s: Some(states[idx.clone()].to_vec()),
-                a: Some(json!(vec![0; 60])),
+                a: Some(json!(vec![0; 60]).into()),
                 r: r[idx.clone()].to_vec(),
                 s_next: Some(states[idx.clone()].iter().map(|x| (x * 3) % 5).collect()),
                 ..TransitionBatch::default()

@@ -124,7 +124,7 @@ fn check(
             TransitionBatch {
                 t: Some(chunk.iter().map(|x| x.t).collect()),
                 s: Some(chunk.iter().map(|x| x.key).collect()),
-                a: Some(json!(vec![0; chunk.len()])),
+                a: Some(json!(vec![0; chunk.len()]).into()),
                 r: chunk.iter().map(|x| x.r).collect(),
                 s_next: Some(
                     chunk

@@ -37,7 +37,7 @@ fn tabular_batch(trs: &[Tr]) -> TransitionBatch {
     TransitionBatch {
         t: Some(trs.iter().map(|x| x.t).collect()),
         s: Some(trs.iter().map(|x| x.s).collect()),
-        a: Some(json!(trs.iter().map(|x| x.a).collect::<Vec<_>>())),
+        a: Some(json!(trs.iter().map(|x| x.a).collect::<Vec<_>>()).into()),
         r: trs.iter().map(|x| x.r).collect(),
         s_next: Some(trs.iter().map(|x| x.s_next).collect()),
         ..TransitionBatch::default()
@@ -350,7 +350,7 @@ fn a_vector_session_with_grid_keys_matches_the_same_stream_with_explicit_keys() 
         quantised
             .ingest(TransitionBatch {
                 state: Some(state.clone()),
-                a: Some(json!(a)),
+                a: Some(json!(a).into()),
                 r: r.clone(),
                 phi_next: Some(phi.clone()),
                 ..TransitionBatch::default()
@@ -363,7 +363,7 @@ fn a_vector_session_with_grid_keys_matches_the_same_stream_with_explicit_keys() 
         explicit
             .ingest(TransitionBatch {
                 key: Some(keys),
-                a: Some(json!(a)),
+                a: Some(json!(a).into()),
                 r,
                 phi_next: Some(phi),
                 ..TransitionBatch::default()
@@ -404,7 +404,7 @@ fn continuous_actions_are_keyed_by_the_same_quantiser() {
     let out = s
         .ingest(TransitionBatch {
             state: Some(vec![vec![0.5]; 3]),
-            a: Some(json!([[0.2, 0.3], [0.9, 0.1], [1.2, 0.1]])),
+            a: Some(json!([[0.2, 0.3], [0.9, 0.1], [1.2, 0.1]]).into()),
             r: vec![0.0; 3],
             phi_next: Some(vec![vec![0.0]; 3]),
             ..TransitionBatch::default()
@@ -415,7 +415,7 @@ fn continuous_actions_are_keyed_by_the_same_quantiser() {
     assert_eq!(s.detail().window_keys, 2);
     let bad = s.ingest(TransitionBatch {
         state: Some(vec![vec![0.5]]),
-        a: Some(json!([[0.2]])),
+        a: Some(json!([[0.2]]).into()),
         r: vec![0.0],
         phi_next: Some(vec![vec![0.0]]),
         ..TransitionBatch::default()
@@ -529,7 +529,7 @@ fn a_refused_batch_leaves_the_session_unchanged() {
         (
             {
                 let mut b = tabular_batch(&[good(36)]);
-                b.a = Some(json!([1.5]));
+                b.a = Some(json!([1.5]).into());
                 b
             },
             "a[0]",
@@ -621,7 +621,7 @@ fn vector_batches_are_validated_against_the_session_features() {
     let before = state_json(&s);
     let base = TransitionBatch {
         state: Some(vec![vec![0.0, 1.0, 2.0]; 2]),
-        a: Some(json!([0, 1])),
+        a: Some(json!([0, 1]).into()),
         r: vec![0.0, 1.0],
         phi_next: Some(vec![vec![0.0, 1.0, 2.0]; 2]),
         ..TransitionBatch::default()

@@ -370,7 +370,7 @@ mod tests {
         let batch = line_batch(br#"{"t": 7, "s": 1, "a": 0, "r": 0.5, "s_next": 2}"#).unwrap();
         assert_eq!(batch.t, Some(vec![7]));
         assert_eq!(batch.s, Some(vec![1]));
-        assert_eq!(batch.a, Some(serde_json::json!([0])));
+        assert_eq!(batch.a, Some(crate::online::ActionColumn::Ids(vec![0])));
         assert_eq!(batch.r, vec![0.5]);
         assert_eq!(batch.s_next, Some(vec![2]));
         let vector =

@@ -12,7 +12,7 @@ use serde_json::Value;
 use crate::online::config::{Features, SessionConfig, VectorFeatures};
 use crate::online::error::{OnlineError, Result};
 use crate::online::features::{combine_key, VectorEncoder};
-use crate::online::session::TransitionBatch;
+use crate::online::session::{ActionColumn, TransitionBatch};
 
 /// Largest magnitude accepted for any number in a batch.
 pub const MAX_ABS_VALUE: f64 = 1e100;
@@ -109,8 +109,36 @@ enum Actions {
     Vectors(Vec<Vec<f64>>),
 }
 
-fn parse_actions(a: &Value, n: usize, action_dim: Option<usize>, bound: u64) -> Result<Actions> {
-    let Value::Array(items) = a else {
+fn parse_actions(
+    a: ActionColumn,
+    n: usize,
+    action_dim: Option<usize>,
+    bound: u64,
+) -> Result<Actions> {
+    // The fast paths: a column that decoded into the typed form the session expects.
+    let a = match (a, action_dim) {
+        (ActionColumn::Ids(ids), None) => {
+            check_len("a", ids.len(), n)?;
+            if let Some(i) = ids.iter().position(|&id| id >= bound) {
+                return Err(bad(
+                    format!("a[{i}]"),
+                    format!("action id {} is out of range (must be < {bound})", ids[i]),
+                ));
+            }
+            return Ok(Actions::Ids(ids));
+        }
+        (ActionColumn::Vectors(rows), Some(dim)) if rows.iter().all(|r| r.len() == dim) => {
+            check_len("a", rows.len(), n)?;
+            for (i, row) in rows.iter().enumerate() {
+                for (j, &x) in row.iter().enumerate() {
+                    check_number(|| format!("a[{i}][{j}]"), "action", x)?;
+                }
+            }
+            return Ok(Actions::Vectors(rows));
+        }
+        (a, _) => a,
+    };
+    let Some(items) = a.to_values() else {
         return Err(bad("a", "must be an array"));
     };
     check_len("a", items.len(), n)?;
@@ -273,7 +301,7 @@ pub fn prepare(
             check_len("s_next", s_next.len(), n)?;
             let n_states = tab.n_states.unwrap_or(1 << 32);
             let n_actions = tab.n_actions.unwrap_or(1 << 32);
-            let Actions::Ids(a) = parse_actions(&a, n, None, n_actions)? else {
+            let Actions::Ids(a) = parse_actions(a, n, None, n_actions)? else {
                 unreachable!("integer actions requested")
             };
             for (name, col) in [("s", &s), ("s_next", &s_next)] {
@@ -356,7 +384,7 @@ fn prepare_vector(
         ));
     }
     let keys = match batch.a {
-        Some(a) => match parse_actions(&a, n, spec.action_dim, u64::MAX)? {
+        Some(a) => match parse_actions(a, n, spec.action_dim, u64::MAX)? {
             Actions::Ids(ids) => state_keys
                 .iter()
                 .zip(&ids)

@@ -24,8 +24,8 @@ pub use schedule::{
     HistoryEntry, Multipliers, ProxyReport, RawProxies, Regime, Schedule, SmoothedProxies,
 };
 pub use session::{
-    IngestOutcome, QSnapshot, Session, SessionDetail, SessionSummary, SnapshotOutcome,
-    TransitionBatch,
+    ActionColumn, IngestOutcome, QSnapshot, Session, SessionDetail, SessionSummary,
+    SnapshotOutcome, TransitionBatch,
 };
 pub use store::{
     CreateSession, Namespace, SessionHandle, SessionStore, StoreLimits, DEFAULT_MAX_LABELS,
