@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Schemathesis (PyPI) against the live /v1/openapi.json with all checks (issue 9, point 5).
+#
+# Installs schemathesis with pip, starts the real server on a random loopback port, runs every
+# check with a bounded number of examples per operation and a bounded wall time, and stops the
+# server. Not part of CI: generated inputs make its run time vary, and it does not pass yet.
+#
+# Last run (MAX_EXAMPLES=10, 1,276 cases, ~6 min on 2 cores): 4 failures, all ST202 "schema-valid
+# request rejected": the document does not yet express the cross-field rules the server
+# enforces (a certificate body is an open `Object`; a Q snapshot needs `q` or `candidates`; a
+# batch's required columns depend on the session's features; config bounds such as
+# eta_min <= eta0 <= eta_max). Expressing them needs oneOf schemas per body.
+#
+#   bash scripts/schemathesis.sh                # HTSCHED_BIN, else target/debug/htsched
+#   MAX_EXAMPLES=50 TIME_LIMIT=600 bash scripts/schemathesis.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+BIN="${HTSCHED_BIN:-target/debug/htsched}"
+MAX_EXAMPLES="${MAX_EXAMPLES:-20}"
+TIME_LIMIT="${TIME_LIMIT:-300}"
+
+if ! command -v schemathesis >/dev/null 2>&1; then
+    python3 -m pip install --quiet 'schemathesis>=4,<5'
+fi
+[ -x "$BIN" ] || cargo build --quiet
+
+PORT="$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
+LOG="$(mktemp)"
+# Long-polls capped at 2 s, below the per-request timeout (an `after_version` in the future
+# otherwise waits the default 60 s and reads as a network error).
+HTSCHED_BIND="127.0.0.1:$PORT" HTSCHED_SERVER__MAX_LONG_POLL_MS=2000 RUST_LOG=warn "$BIN" serve >"$LOG" 2>&1 &
+SERVER=$!
+trap 'kill "$SERVER" 2>/dev/null || true; wait "$SERVER" 2>/dev/null || true; rm -f "$LOG"' EXIT
+for _ in $(seq 100); do
+    curl -fs "http://127.0.0.1:$PORT/healthz" >/dev/null 2>&1 && break
+    sleep 0.1
+done
+
+timeout "$TIME_LIMIT" schemathesis run "http://127.0.0.1:$PORT/v1/openapi.json" \
+    --url "http://127.0.0.1:$PORT" \
+    --checks all \
+    --max-examples "$MAX_EXAMPLES" \
+    --request-timeout 10 \
+    --generation-deterministic
