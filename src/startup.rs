@@ -1,4 +1,5 @@
-//! Wiring: shared state, the router with its layers, and the server's life cycle.
+//! Wiring: the router with its layers, and the server's life cycle. The shared state lives in
+//! [`crate::state`], so handlers never import this module.
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -18,82 +19,13 @@ use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 
 use crate::api;
-use crate::api::auth::{authenticate, Authenticator};
-use crate::api::limits::{request_limits, RequestLimits};
-use crate::certify::jobs::JobQueue;
-use crate::certify::Limits;
+use crate::api::auth::authenticate;
+use crate::api::limits::request_limits;
 use crate::config::Config;
 use crate::metrics::Metrics;
 use crate::online::journal::{Journal, JournalOptions};
-use crate::online::{SessionStore, StoreLimits};
 use crate::server::ConnectionLimits;
-
-/// Everything a handler may need. Cheap to clone.
-#[derive(Clone)]
-pub struct AppState {
-    pub config: Arc<Config>,
-    pub sessions: Arc<SessionStore>,
-    pub metrics: Arc<Metrics>,
-    pub certificates: Arc<JobQueue>,
-    /// The tenants and their token hashes (`[auth]`).
-    pub auth: Arc<Authenticator>,
-    /// The concurrency limit and the request body deadline.
-    pub request_limits: Arc<RequestLimits>,
-    /// The latest `/metrics` text and when its rendering began (see `api::ops`).
-    pub metrics_render: Arc<tokio::sync::Mutex<Option<(Instant, axum::body::Bytes)>>>,
-    pub shutdown: Shutdown,
-}
-
-/// Tells long-lived responses (SSE, long-polls, NDJSON streams) that the server is stopping, so
-/// a graceful shutdown finishes them instead of waiting on their clients forever.
-#[derive(Clone, Default)]
-pub struct Shutdown(Arc<tokio::sync::watch::Sender<bool>>);
-
-impl Shutdown {
-    pub fn trigger(&self) {
-        self.0.send_replace(true);
-    }
-
-    /// Resolves once `trigger` has been called (at once if it already was).
-    pub async fn wait(&self) {
-        let mut receiver = self.0.subscribe();
-        let _ = receiver.wait_for(|&stopping| stopping).await;
-    }
-}
-
-impl AppState {
-    pub fn new(config: Config) -> AppState {
-        let sessions = SessionStore::new(StoreLimits {
-            max_sessions: config.limits.max_sessions,
-            max_session_bytes: config.limits.max_session_bytes,
-            max_labels: config.limits.max_labels,
-            max_label_bytes: config.limits.max_label_bytes,
-        })
-        .with_history_len(config.limits.history_len);
-        let metrics = Arc::new(Metrics::new(config.metrics.per_session));
-        let certificates = JobQueue::new(config.certify.workers, config.certify.queue_capacity)
-            .with_keep_finished(config.certify.keep_finished)
-            .with_limits(Limits {
-                max_solves: config.certify.max_solves,
-                max_work: config.certify.max_work,
-                max_bytes: config.certify.max_job_bytes,
-            });
-        certificates.set_observer(metrics.clone());
-        AppState {
-            metrics,
-            sessions: Arc::new(sessions),
-            certificates: Arc::new(certificates),
-            auth: Arc::new(Authenticator::new(&config.auth)),
-            metrics_render: Arc::default(),
-            request_limits: Arc::new(RequestLimits::new(
-                config.limits.max_concurrent_requests,
-                Duration::from_millis(config.server.request_timeout_ms),
-            )),
-            shutdown: Shutdown::default(),
-            config: Arc::new(config),
-        }
-    }
-}
+pub use crate::state::{AppState, Shutdown};
 
 #[derive(OpenApi)]
 #[openapi(info(
@@ -113,6 +45,7 @@ pub fn router(state: AppState) -> Router {
     let mut openapi = openapi;
     api::auth::document(&mut openapi);
     api::limits::document(&mut openapi);
+    api::error::document(&mut openapi);
     let openapi = Arc::new(openapi);
     let body_limit = state.config.limits.max_body_bytes;
     routes
@@ -123,9 +56,10 @@ pub fn router(state: AppState) -> Router {
                 async move { axum::Json(openapi.as_ref().clone()) }
             }),
         )
-        .fallback(|uri: axum::http::Uri| async move {
-            api::ApiError::not_found(format!("no route for `{}`", uri.path()))
-        })
+        // Every answer of the router itself in our error body too: 405 (with `Allow`) and the
+        // 404 of a route that does not exist.
+        .method_not_allowed_fallback(api::error::method_not_allowed)
+        .fallback(api::error::no_route)
         // Innermost first: the per-request bounds, then auth (an unauthenticated request takes
         // no concurrency permit), both inside the metrics layer so their 401/408/503 answers
         // are counted under their route like any other.
@@ -137,6 +71,8 @@ pub fn router(state: AppState) -> Router {
             state.auth.clone(),
             authenticate,
         ))
+        // Outside auth and the limits, so their early refusals close the connection too.
+        .layer(middleware::from_fn(api::extract::close_unread_bodies))
         .layer(middleware::from_fn_with_state(
             state.metrics.clone(),
             track_http,
@@ -161,7 +97,7 @@ pub fn router(state: AppState) -> Router {
                     tracing::info_span!("http", method = %request.method(), route, request_id)
                 }),
             PropagateRequestIdLayer::x_request_id(),
-            CatchPanicLayer::new(),
+            CatchPanicLayer::custom(api::error::panicked),
             DefaultBodyLimit::max(body_limit),
         ))
         .with_state(state)
