@@ -10,6 +10,8 @@ pub mod certify;
 pub mod cli;
 pub mod config;
 pub mod durability;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod json;
 pub mod metrics;
 pub mod online;

@@ -1,0 +1,9 @@
+//! Fuzz target `ingest`: see `htsched::fuzzing::ingest`, which the replay of kept inputs
+//! (`tests/fuzz_regressions.rs`) runs too.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(|data: &[u8]| {
+    let _ = htsched::fuzzing::ingest(data);
+});
