@@ -79,6 +79,11 @@ pub struct LimitsConfig {
     /// A session with no accepted request (create, batch, snapshot) for this long is deleted
     /// (counted in `htsched_sessions_expired_total`); 0 keeps sessions until deleted.
     pub session_ttl_ms: u64,
+    /// With authentication on: a tenant's ingest work (batches, NDJSON lines, Q snapshots) runs
+    /// on at most this many cores at once, so one tenant's flood leaves the others a core
+    /// (`api::tenant_share`); 0 = all cores but one (at least one). Without authentication
+    /// there is one tenant and no share.
+    pub tenant_parallelism: usize,
 }
 
 impl Default for LimitsConfig {
@@ -93,6 +98,7 @@ impl Default for LimitsConfig {
             max_connections: 1024,
             max_concurrent_requests: 512,
             session_ttl_ms: 0,
+            tenant_parallelism: 0,
         }
     }
 }
@@ -297,6 +303,15 @@ impl Config {
             if value == 0 {
                 return Err(invalid(key, "must be at least 1"));
             }
+        }
+        if l.tenant_parallelism > 4096 {
+            return Err(invalid(
+                "limits.tenant_parallelism",
+                format!(
+                    "must be at most 4096 (0 = all cores but one), got {}",
+                    l.tenant_parallelism
+                ),
+            ));
         }
         let c = &self.certify;
         for (key, value) in [

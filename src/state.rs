@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use crate::api::auth::Authenticator;
 use crate::api::limits::RequestLimits;
+use crate::api::tenant_share::TenantShares;
 use crate::certify::jobs::JobQueue;
 use crate::certify::Limits;
 use crate::config::Config;
@@ -24,6 +25,8 @@ pub struct AppState {
     pub auth: Arc<Authenticator>,
     /// The concurrency limit and the request body deadline.
     pub request_limits: Arc<RequestLimits>,
+    /// Each tenant's share of the cores for ingest work (only with authentication on).
+    pub tenant_shares: Arc<TenantShares>,
     /// The latest `/metrics` text and when its rendering began (see `api::ops`).
     pub metrics_render: Arc<tokio::sync::Mutex<Option<(Instant, axum::body::Bytes)>>>,
     pub shutdown: Shutdown,
@@ -69,6 +72,14 @@ impl AppState {
             sessions: Arc::new(sessions),
             certificates: Arc::new(certificates),
             auth: Arc::new(Authenticator::new(&config.auth)),
+            tenant_shares: Arc::new(if config.auth.enabled {
+                TenantShares::new(
+                    config.auth.tenants.iter().map(|t| t.name.as_str()),
+                    config.limits.tenant_parallelism,
+                )
+            } else {
+                TenantShares::unlimited()
+            }),
             metrics_render: Arc::default(),
             request_limits: Arc::new(RequestLimits::new(
                 config.limits.max_concurrent_requests,

@@ -61,6 +61,8 @@ pub async fn post_transitions(
     match body_kind(request.headers(), true)? {
         BodyKind::Json => {
             let bytes = read_body(request).await?;
+            // The CPU work under the tenant's share of the cores (authentication on).
+            let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
             let outcome = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
                 let handle = handle.clone();
                 run_blocking(move || {
@@ -72,6 +74,7 @@ pub async fn post_transitions(
                 let batch: TransitionBatch = decode(&bytes)?;
                 handle.ingest(batch)?
             };
+            drop(permit);
             record(&state, &sessions, &id, &outcome);
             // Acknowledged only once durable (per `storage.fsync`, with a data directory).
             handle.durable(outcome.lsn).await?;
@@ -303,6 +306,7 @@ async fn apply_line(
     if line.iter().all(u8::is_ascii_whitespace) {
         return Ok(());
     }
+    let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
     let outcome = if line.len() > BLOCKING_THRESHOLD_BYTES {
         let handle = handle.clone();
         let line = line.to_vec();
@@ -310,6 +314,7 @@ async fn apply_line(
     } else {
         handle.ingest(line_batch(line)?)?
     };
+    drop(permit);
     record(state, sessions, handle.id(), &outcome);
     progress.accepted += outcome.accepted;
     progress.ticks += outcome.ticks;
@@ -324,7 +329,7 @@ async fn apply_line(
 /// columns; otherwise it is one transition (`{t?, s, a, r, s_next}` or the vector form), turned
 /// into a batch of one by wrapping every value in a one-element array, so both forms go through
 /// the same validation (and name fields as `r[0]`). Both are strict: an object, no key twice.
-pub(crate) fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
+pub fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
     if crate::json::top_level_is_array(line, "r") == Some(true) {
         return decode(line);
     }
@@ -371,8 +376,10 @@ pub async fn post_q_snapshot(
 ) -> Result<Json<SnapshotOutcome>, ApiError> {
     let handle = sessions.get(&id)?;
     let bytes = json_body(request).await?;
+    let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
     let snapshot: QSnapshot = decode_off_runtime(bytes).await?;
     let outcome = handle.q_snapshot(snapshot)?;
+    drop(permit);
     handle.durable(outcome.lsn).await?;
     let series = sessions.series(&id);
     state.metrics.record_schedule(&series, &outcome.schedule);

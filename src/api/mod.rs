@@ -11,6 +11,7 @@ pub mod limits;
 pub mod ops;
 pub mod schedule;
 pub mod sessions;
+pub mod tenant_share;
 
 pub use error::ApiError;
 pub use extract::Json;
