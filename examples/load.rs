@@ -3,14 +3,23 @@
 //! ```sh
 //! cargo run --release --example load -- [--addr 127.0.0.1:PORT] [--batches 200] [--batch 4096]
 //!     [--writers 2] [--sessions 1000] [--gets 20000] [--readers 4] [--max-secs 60]
+//!     [--flood-writers 2] [--max-flood-p99-ms 5]
+//!     [--tenant-parallelism 0]
 //! ```
 //!
 //! Without `--addr` it starts the real server in-process on 127.0.0.1:0 (same runtime, so the
-//! figures include both sides of the socket on the same cores). Two phases:
+//! figures include both sides of the socket on the same cores). Three phases:
 //! (a) tabular transitions per second end to end with JSON batches of `--batch` rows, `--writers`
 //!     sessions fed in parallel (one session's batches are serialised by its mutex anyway);
 //! (b) `GET /v1/sessions/{id}/schedule` latency, p50/p99, over `--sessions` live sessions while
 //!     a writer keeps ingesting small batches into them round-robin.
+//! (c) tenant isolation (in-process only): a second server with authentication and two tenants;
+//!     the `quiet` tenant's `GET /schedule` p50/p99 alone, then while the `flood` tenant's
+//!     `--flood-writers` post batches of `--batch` rows as fast as they are answered. The script
+//!     exits with 1 when the quiet tenant's p99 under the flood exceeds `--max-flood-p99-ms`
+//!     (README, "Performance"), so the bound is checked by a run, not by CI timing.
+//!     `--tenant-parallelism` sets `limits.tenant_parallelism` (0: all cores but one). (An absolute
+//!     bound: the p99 alone is a few tens of µs, so a ratio to it mostly measures the noise.)
 //! Each phase stops after its count or after `--max-secs`, whichever comes first.
 
 use std::time::{Duration, Instant};
@@ -28,6 +37,9 @@ struct Args {
     gets: usize,
     readers: usize,
     max_secs: u64,
+    flood_writers: usize,
+    max_flood_p99_ms: f64,
+    tenant_parallelism: usize,
 }
 
 fn parse_args() -> Args {
@@ -40,6 +52,9 @@ fn parse_args() -> Args {
         gets: 20_000,
         readers: 4,
         max_secs: 60,
+        flood_writers: 2,
+        max_flood_p99_ms: 5.0,
+        tenant_parallelism: 0,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -53,6 +68,13 @@ fn parse_args() -> Args {
             "--gets" => args.gets = value().parse().expect("--gets N"),
             "--readers" => args.readers = value().parse().expect("--readers N"),
             "--max-secs" => args.max_secs = value().parse().expect("--max-secs N"),
+            "--flood-writers" => args.flood_writers = value().parse().expect("--flood-writers N"),
+            "--tenant-parallelism" => {
+                args.tenant_parallelism = value().parse().expect("--tenant-parallelism N")
+            }
+            "--max-flood-p99-ms" => {
+                args.max_flood_p99_ms = value().parse().expect("--max-flood-p99-ms X")
+            }
             other => panic!("unknown flag {other}"),
         }
     }
@@ -82,8 +104,16 @@ fn batch_body(rows: usize, seed: u64) -> String {
 }
 
 async fn create(client: &reqwest::Client, base: &str, id: &str) {
-    let response = client
-        .post(format!("{base}/v1/sessions"))
+    create_as(client, base, id, None).await
+}
+
+/// `token`: the tenant's bearer token when the server has authentication on.
+async fn create_as(client: &reqwest::Client, base: &str, id: &str, token: Option<&str>) {
+    let mut request = client.post(format!("{base}/v1/sessions"));
+    if let Some(token) = token {
+        request = request.bearer_auth(token);
+    }
+    let response = request
         .json(&json!({"id": id, "config": {"features": {"tabular": {"n_states": 100, "n_actions": 4}}}}))
         .send()
         .await
@@ -97,8 +127,15 @@ async fn create(client: &reqwest::Client, base: &str, id: &str) {
 }
 
 async fn post_batch(client: &reqwest::Client, url: &str, body: &str) {
-    let response = client
-        .post(url)
+    post_batch_as(client, url, body, None).await
+}
+
+async fn post_batch_as(client: &reqwest::Client, url: &str, body: &str, token: Option<&str>) {
+    let mut request = client.post(url);
+    if let Some(token) = token {
+        request = request.bearer_auth(token);
+    }
+    let response = request
         .header("content-type", "application/json")
         .body(body.to_owned())
         .send()
@@ -252,5 +289,142 @@ async fn main() {
     if let Some((tx, server)) = _server {
         let _ = tx.send(());
         let _ = server.await;
+        if !tenant_isolation(&client, &args).await {
+            std::process::exit(1);
+        }
     }
+}
+
+const QUIET_TOKEN: &str = "quiet-tenant-token";
+const FLOOD_TOKEN: &str = "flood-tenant-token";
+
+fn sha256_hex(token: &str) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(token.as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// The quiet tenant's schedule latencies (ms) over its `sessions`, `count` GETs from two readers.
+async fn quiet_latencies(
+    client: &reqwest::Client,
+    base: &str,
+    sessions: usize,
+    count: usize,
+    deadline: Duration,
+) -> Vec<f64> {
+    let started = Instant::now();
+    let mut readers = Vec::new();
+    for r in 0..2u64 {
+        let (client, base) = (client.clone(), base.to_owned());
+        readers.push(tokio::spawn(async move {
+            let mut rng = ChaCha8Rng::seed_from_u64(200 + r);
+            let mut latencies = Vec::with_capacity(count / 2);
+            while latencies.len() < count / 2 && started.elapsed() < deadline {
+                let url = format!(
+                    "{base}/v1/sessions/quiet-{}/schedule",
+                    rng.random_range(0..sessions)
+                );
+                let t0 = Instant::now();
+                let response = client
+                    .get(&url)
+                    .bearer_auth(QUIET_TOKEN)
+                    .send()
+                    .await
+                    .expect("get");
+                assert_eq!(response.status(), 200);
+                let _ = response.bytes().await.expect("body");
+                latencies.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+            latencies
+        }));
+    }
+    let mut latencies = Vec::new();
+    for reader in readers {
+        latencies.extend(reader.await.expect("reader"));
+    }
+    latencies.sort_by(f64::total_cmp);
+    latencies
+}
+
+/// Phase (c): does one tenant's flood of ingest slow another tenant's schedule reads beyond
+/// `--max-flood-p99-ms`? Returns whether the bound held.
+async fn tenant_isolation(client: &reqwest::Client, args: &Args) -> bool {
+    let deadline = Duration::from_secs(args.max_secs);
+    let mut config = htsched::config::Config::default();
+    config.server.bind = "127.0.0.1:0".into();
+    config.auth.enabled = true;
+    config.limits.tenant_parallelism = args.tenant_parallelism;
+    for (name, token) in [("quiet", QUIET_TOKEN), ("flood", FLOOD_TOKEN)] {
+        config.auth.tenants.push(htsched::config::TenantConfig {
+            name: name.into(),
+            token_sha256: sha256_hex(token),
+            scrape_all: false,
+        });
+    }
+    let app = htsched::startup::Application::build(config)
+        .await
+        .expect("bind");
+    let base = format!("http://{}", app.local_addr());
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(app.run_until(async {
+        let _ = rx.await;
+    }));
+
+    let quiet_sessions = 100;
+    let small = batch_body(64, 3);
+    for i in 0..quiet_sessions {
+        let id = format!("quiet-{i}");
+        create_as(client, &base, &id, Some(QUIET_TOKEN)).await;
+        let url = format!("{base}/v1/sessions/{id}/transitions");
+        post_batch_as(client, &url, &small, Some(QUIET_TOKEN)).await;
+    }
+    let gets = args.gets.max(2_000);
+    let alone = quiet_latencies(client, &base, quiet_sessions, gets, deadline).await;
+
+    let big = batch_body(args.batch, 4);
+    for w in 0..args.flood_writers {
+        create_as(client, &base, &format!("flood-{w}"), Some(FLOOD_TOKEN)).await;
+    }
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut writers = Vec::new();
+    for w in 0..args.flood_writers {
+        let (client, body, stop) = (client.clone(), big.clone(), stop.clone());
+        let url = format!("{base}/v1/sessions/flood-{w}/transitions");
+        writers.push(tokio::spawn(async move {
+            let mut posted = 0usize;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                post_batch_as(&client, &url, &body, Some(FLOOD_TOKEN)).await;
+                posted += 1;
+            }
+            posted
+        }));
+    }
+    let started = Instant::now();
+    // Let the flood reach its pace before measuring.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let flooded = quiet_latencies(client, &base, quiet_sessions, gets, deadline).await;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let mut posted = 0;
+    for writer in writers {
+        posted += writer.await.expect("flood writer");
+    }
+    let secs = started.elapsed().as_secs_f64();
+    let _ = tx.send(());
+    let _ = server.await;
+
+    let (p50_alone, p99_alone) = (percentile(&alone, 0.5), percentile(&alone, 0.99));
+    let (p50_flood, p99_flood) = (percentile(&flooded, 0.5), percentile(&flooded, 0.99));
+    println!(
+        "(c) tenant isolation: the quiet tenant's {} GET /schedule alone p50 {p50_alone:.3} ms, p99 {p99_alone:.3} ms; \
+         with {} flood writer(s) of the other tenant ({:.0} transitions/s) p50 {p50_flood:.3} ms, p99 {p99_flood:.3} ms \
+         ({:.1}× alone; bound {} ms)",
+        alone.len(),
+        args.flood_writers,
+        (posted * args.batch) as f64 / secs.max(1e-9),
+        p99_flood / p99_alone,
+        args.max_flood_p99_ms
+    );
+    p99_flood <= args.max_flood_p99_ms
 }
