@@ -52,7 +52,9 @@ pub async fn get_schedule(
     Query(query): Query<ScheduleQuery>,
 ) -> Result<Json<Schedule>, ApiError> {
     let handle = sessions.get(&id)?;
-    let Some(after) = query.after_version else {
+    let after_version = int64_query("after_version", query.after_version)?;
+    let wait_ms = int64_query("wait_ms", query.wait_ms)?;
+    let Some(after) = after_version else {
         return Ok(Json(handle.schedule()));
     };
     let mut receiver = handle.subscribe();
@@ -62,7 +64,7 @@ pub async fn get_schedule(
     }
     drop(handle);
     let cap = state.config.server.max_long_poll_ms;
-    let wait = Duration::from_millis(query.wait_ms.unwrap_or(cap).min(cap));
+    let wait = Duration::from_millis(wait_ms.unwrap_or(cap).min(cap));
     let deadline = tokio::time::Instant::now() + wait;
     loop {
         let check = tokio::time::sleep(LIVENESS_CHECK.min(wait));
@@ -176,6 +178,20 @@ fn schedule_event(schedule: &Schedule) -> Event {
         .event("schedule")
         .id(schedule.version.to_string())
         .data(data)
+}
+
+/// The document gives query integers as `int64`, so a value past `i64::MAX` is refused by name
+/// rather than read (Schemathesis found it accepted).
+fn int64_query(name: &str, value: Option<u64>) -> Result<Option<u64>, ApiError> {
+    match value {
+        Some(v) if v > i64::MAX as u64 => Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "bad_query",
+            format!("`{name}` must be at most {} (int64), got {v}", i64::MAX),
+        )
+        .with_field(name)),
+        value => Ok(value),
+    }
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
