@@ -151,6 +151,25 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[index.min(sorted.len() - 1)]
 }
 
+/// A running in-process server: its base URL, and what stops it (send, then await).
+type Running = (
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<std::io::Result<()>>,
+);
+
+/// The real server on `config`'s loopback address, in this process.
+async fn start_server(config: htsched::config::Config) -> (String, Running) {
+    let app = htsched::startup::Application::build(config)
+        .await
+        .expect("bind");
+    let base = format!("http://{}", app.local_addr());
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(app.run_until(async {
+        let _ = rx.await;
+    }));
+    (base, (tx, server))
+}
+
 #[tokio::main]
 async fn main() {
     let args = parse_args();
@@ -160,15 +179,8 @@ async fn main() {
         None => {
             let mut config = htsched::config::Config::default();
             config.server.bind = "127.0.0.1:0".into();
-            let app = htsched::startup::Application::build(config)
-                .await
-                .expect("bind");
-            let base = format!("http://{}", app.local_addr());
-            let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-            let server = tokio::spawn(app.run_until(async {
-                let _ = rx.await;
-            }));
-            (base, Some((tx, server)))
+            let (base, server) = start_server(config).await;
+            (base, Some(server))
         }
     };
     let client = reqwest::Client::builder()
@@ -363,14 +375,7 @@ async fn tenant_isolation(client: &reqwest::Client, args: &Args) -> bool {
             scrape_all: false,
         });
     }
-    let app = htsched::startup::Application::build(config)
-        .await
-        .expect("bind");
-    let base = format!("http://{}", app.local_addr());
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(app.run_until(async {
-        let _ = rx.await;
-    }));
+    let (base, (tx, server)) = start_server(config).await;
 
     let quiet_sessions = 100;
     let small = batch_body(64, 3);
