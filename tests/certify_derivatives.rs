@@ -1,6 +1,7 @@
-//! Exact IFT derivatives against central finite differences of re-solved Q*, on random dense and
-//! sparse paths under both interpolations (relative error ≤ 1e-6). Richardson-extrapolated
-//! differences (O(h⁴)) keep the truncation error far below the tolerance.
+//! Exact IFT derivatives against central finite differences of re-solved Q* (for Q') and of the
+//! exact Q' (for Q''), on random dense and sparse paths under both interpolations (relative
+//! error ≤ 1e-6). Richardson-extrapolated differences (O(h⁴)) keep the truncation error far
+//! below the tolerance.
 
 use htsched::certify::input::{Interpolation, PathInput, PathSpec};
 use htsched::certify::path::Model;
@@ -24,46 +25,44 @@ fn rel_err(exact: &[f64], approx: &[f64]) -> f64 {
         / scale
 }
 
-/// Checks Q' and Q'' at τ (interior of a segment) against finite differences.
+/// Checks Q' at τ (interior of a segment) against central differences of Q*, and Q'' against
+/// central differences of the exact Q'. Differencing Q' rather than taking a second difference
+/// of Q keeps the solver's residual (SOLVE_TOL·‖Q‖ ≈ 1e-12) from being divided by h²: a second
+/// difference at h = 1e-2 carried 1.7e-6 of a small |Q''| in noise alone (seed 3078, S = 2,
+/// A = 3, τ = 0.05), and larger h let smoothstep's higher derivatives through.
 fn check(p: &PathInput, tau: f64) {
     let model = Model::new(p).unwrap();
     let mut solver = Solver::new(&model);
     let l = model.locus(tau);
     let sol = solver.solve(&l, None).unwrap();
     let d = solver.derivatives(&sol).unwrap();
-    let mut q_at = |t: f64| {
+    // (Q*, Q') at τ + δ on the same segment, with π* required unchanged inside the stencil
+    let mut at = |t: f64| {
         let lt = model.locus_on(t, l.seg);
         let s = solver.solve(&lt, Some(&sol.pi)).unwrap();
         assert_eq!(
             s.pi, sol.pi,
             "π* changed within the difference stencil at τ={tau}"
         );
-        s.q
+        let q1 = solver.derivatives(&s).unwrap().q1;
+        (s.q, q1)
     };
-    // Q' with h = 1e-3, Q'' with h = 1e-2 (its round-off grows like ε/h²), both Richardson-
-    // extrapolated from h and h/2
+    // central differences Richardson-extrapolated from h and h/2 (O(h⁴)): h = 1e-3 for Q',
+    // h = 3e-3 for Q'' (Q' carries its own solve residual, which the difference divides by h)
     let n = sol.q.len();
-    let q0 = sol.q.clone();
-    let mut fd = |h: f64, second: bool| -> Vec<f64> {
-        let mut at = |h: f64| {
-            let (p, m) = (q_at(tau + h), q_at(tau - h));
-            (0..n)
-                .map(|i| {
-                    if second {
-                        (p[i] - 2.0 * q0[i] + m[i]) / (h * h)
-                    } else {
-                        (p[i] - m[i]) / (2.0 * h)
-                    }
-                })
-                .collect::<Vec<_>>()
+    let mut central = |h: f64| {
+        let ((qp, q1p), (qm, q1m)) = (at(tau + h), at(tau - h));
+        let diff = |p: &[f64], m: &[f64]| -> Vec<f64> {
+            (0..n).map(|i| (p[i] - m[i]) / (2.0 * h)).collect()
         };
-        let (a, b) = (at(h), at(h / 2.0));
-        (0..n).map(|i| (4.0 * b[i] - a[i]) / 3.0).collect()
+        (diff(&qp, &qm), diff(&q1p, &q1m))
     };
-    let fd1 = fd(1e-3, false);
-    let fd2 = fd(1e-2, true);
-    let e1 = rel_err(&d.q1, &fd1);
-    let e2 = rel_err(&d.q2, &fd2);
+    let ((a1, _), (b1, _)) = (central(1e-3), central(5e-4));
+    let ((_, a2), (_, b2)) = (central(3e-3), central(1.5e-3));
+    let richardson =
+        |a: &[f64], b: &[f64]| -> Vec<f64> { (0..n).map(|i| (4.0 * b[i] - a[i]) / 3.0).collect() };
+    let e1 = rel_err(&d.q1, &richardson(&a1, &b1));
+    let e2 = rel_err(&d.q2, &richardson(&a2, &b2));
     assert!(e1 <= 1e-6, "Q' relative error {e1:e} at τ={tau}");
     assert!(e2 <= 1e-6, "Q'' relative error {e2:e} at τ={tau}");
 }
@@ -104,7 +103,7 @@ fn sparse_smoothstep_derivatives_match_finite_differences() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(16))]
+    #![proptest_config(ProptestConfig::with_cases(64))]
     #[test]
     fn derivatives_match_finite_differences_on_random_dense_paths(
         seed in 0u64..10_000, s in 2usize..10, a in 2usize..4, u in 0.05f64..0.45, smooth: bool,
