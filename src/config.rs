@@ -67,6 +67,10 @@ pub struct LimitsConfig {
     pub max_session_bytes: u64,
     /// Per-tick history entries kept per session (a ring).
     pub history_len: usize,
+    /// Bytes all live sessions may reserve together (each reserves its full-window estimate, a
+    /// full history ring and its labels); a creation past it is refused with 429. 0 = three
+    /// quarters of the memory this process may use (its cgroup's limit, else the machine's).
+    pub max_total_session_bytes: u64,
     /// Labels per session at most (400 past it).
     pub max_labels: usize,
     /// Bytes of one label, key plus value, at most (400 past it).
@@ -93,6 +97,7 @@ impl Default for LimitsConfig {
             max_body_bytes: 64 * 1024 * 1024,
             max_session_bytes: 512 * 1024 * 1024,
             history_len: 4096,
+            max_total_session_bytes: 0,
             max_labels: crate::online::DEFAULT_MAX_LABELS,
             max_label_bytes: crate::online::DEFAULT_MAX_LABEL_BYTES,
             max_connections: 1024,
@@ -274,6 +279,37 @@ fn invalid(key: &str, message: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
         key: key.to_owned(),
         message: message.into(),
+    }
+}
+
+impl LimitsConfig {
+    /// `max_total_session_bytes` resolved: the configured value, or for 0 three quarters of
+    /// [`usable_memory_bytes`] (no budget when that cannot be read).
+    pub fn total_session_budget(&self) -> u64 {
+        match self.max_total_session_bytes {
+            0 => usable_memory_bytes().map_or(u64::MAX, |bytes| bytes / 4 * 3),
+            bytes => bytes,
+        }
+    }
+}
+
+/// The memory this process may use: its cgroup's limit (v2 `memory.max`, v1
+/// `memory.limit_in_bytes`) when one is set, else the machine's `MemTotal`; `None` where
+/// neither can be read (not Linux).
+pub fn usable_memory_bytes() -> Option<u64> {
+    let read = |path: &str| std::fs::read_to_string(path).ok();
+    let machine = read("/proc/meminfo").and_then(|text| {
+        let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+        let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kib * 1024)
+    });
+    // "max" (v2) or a huge sentinel (v1) mean no limit: keep the machine's figure then
+    let cgroup = read("/sys/fs/cgroup/memory.max")
+        .or_else(|| read("/sys/fs/cgroup/memory/memory.limit_in_bytes"))
+        .and_then(|text| text.trim().parse::<u64>().ok());
+    match (cgroup, machine) {
+        (Some(limit), Some(total)) => Some(limit.min(total)),
+        (limit, total) => limit.or(total),
     }
 }
 

@@ -91,6 +91,7 @@ pub fn ingest(data: &[u8]) -> bool {
         max_session_bytes: 64 << 20,
         max_labels: 4,
         max_label_bytes: 64,
+        max_total_session_bytes: u64::MAX,
     });
     let config = if selector & 1 == 0 { TABULAR } else { VECTOR };
     let config: SessionConfigInput = serde_json::from_str(config).expect("a valid config");

@@ -22,6 +22,9 @@ pub struct Metrics {
     transitions_total: IntCounterVec,
     // service-wide
     pub sessions: IntGauge,
+    /// Bytes the live sessions reserve against `limits.max_total_session_bytes`, and that budget.
+    pub session_reserved_bytes: IntGauge,
+    pub session_budget_bytes: IntGauge,
     pub http_requests_total: IntCounterVec,
     pub http_request_duration_seconds: HistogramVec,
     pub ingest_batch_size: Histogram,
@@ -122,6 +125,14 @@ impl Metrics {
                 session
             )),
             sessions: reg!(IntGauge::with_opts(opts("sessions", "Live sessions."))),
+            session_reserved_bytes: reg!(IntGauge::with_opts(opts(
+                "session_reserved_bytes",
+                "Bytes the live sessions reserve (full windows, full history ring, labels)."
+            ))),
+            session_budget_bytes: reg!(IntGauge::with_opts(opts(
+                "session_budget_bytes",
+                "limits.max_total_session_bytes as resolved: what all sessions may reserve."
+            ))),
             http_requests_total: reg!(IntCounterVec::new(
                 opts("http_requests_total", "HTTP requests by route template."),
                 &["route", "method", "status"]

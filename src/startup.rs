@@ -183,6 +183,10 @@ impl Application {
         let addr = self.local_addr();
         tracing::info!(%addr, "htsched listening");
         tracing::info!("{}", storage_notice(&self.state.config));
+        tracing::info!(
+            budget_bytes = self.state.sessions.limits().max_total_session_bytes,
+            "sessions may reserve this much memory together (`limits.max_total_session_bytes`)"
+        );
         let state = self.state.clone();
         match auth_notice(&self.state.config, addr) {
             AuthNotice::Warn(message) => tracing::warn!(%addr, "{message}"),

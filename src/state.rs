@@ -56,6 +56,7 @@ impl AppState {
             max_session_bytes: config.limits.max_session_bytes,
             max_labels: config.limits.max_labels,
             max_label_bytes: config.limits.max_label_bytes,
+            max_total_session_bytes: config.limits.total_session_budget(),
         })
         .with_history_len(config.limits.history_len);
         let metrics = Arc::new(Metrics::new(config.metrics.per_session));

@@ -93,6 +93,16 @@ pub async fn metrics(
 ) -> Result<impl IntoResponse, ApiError> {
     let arrived = Instant::now();
     state.metrics.sessions.set(state.sessions.len() as i64);
+    let limits = state.sessions.limits();
+    let clamp = |bytes: u64| i64::try_from(bytes).unwrap_or(i64::MAX);
+    state
+        .metrics
+        .session_reserved_bytes
+        .set(clamp(state.sessions.reserved_bytes()));
+    state
+        .metrics
+        .session_budget_bytes
+        .set(clamp(limits.max_total_session_bytes));
     let auth = &state.config.auth;
     let metrics = state.metrics.clone();
     let text: Bytes = if auth.enabled && auth.metrics == MetricsAccess::Token {

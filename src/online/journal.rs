@@ -477,6 +477,7 @@ mod tests {
             max_session_bytes: 64 << 20,
             max_labels: 8,
             max_label_bytes: 64,
+            max_total_session_bytes: u64::MAX,
         }))
     }
 

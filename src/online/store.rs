@@ -39,6 +39,10 @@ pub struct StoreLimits {
     pub max_labels: usize,
     /// Bytes of one label (key plus value) at most.
     pub max_label_bytes: usize,
+    /// The sum of every live session's reservation (its memory estimate at full windows and a
+    /// full history ring, labels included) at most; a creation past it is refused (429). It is
+    /// what keeps `max_sessions` full-sized sessions from outgrowing the machine.
+    pub max_total_session_bytes: u64,
 }
 
 /// Defaults of the label caps (the config's `limits.max_labels`, `limits.max_label_bytes`).
@@ -71,6 +75,8 @@ pub struct SessionStore {
     journal: OnceLock<Arc<Journal>>,
     /// The serial number of the next session incarnation (see `online::journal`).
     next_sid: AtomicU64,
+    /// The sum of live sessions' reservations; changed only under the map's write lock.
+    reserved_bytes: AtomicU64,
 }
 
 fn check_id(id: &str) -> Result<()> {
@@ -97,7 +103,21 @@ impl SessionStore {
             sessions: RwLock::new(HashMap::new()),
             journal: OnceLock::new(),
             next_sid: AtomicU64::new(1),
+            reserved_bytes: AtomicU64::new(0),
         }
+    }
+
+    /// What a session of `config` and `labels` may grow to: full windows, a full history ring
+    /// and its labels. Reserved against `max_total_session_bytes` while the session lives.
+    fn reservation(&self, config: &SessionConfig, labels: &BTreeMap<String, String>) -> u64 {
+        config.memory_estimate_bytes()
+            + self.history_len as u64 * HISTORY_ENTRY_BYTES
+            + labels_bytes(labels)
+    }
+
+    /// The sum of every live session's reservation (see [`StoreLimits::max_total_session_bytes`]).
+    pub fn reserved_bytes(&self) -> u64 {
+        self.reserved_bytes.load(Ordering::SeqCst)
     }
 
     /// Bound every new session's per-tick history ring (the server's `limits.history_len`).
@@ -156,17 +176,30 @@ impl SessionStore {
     ) -> Arc<SessionHandle> {
         session.set_history_len(self.history_len);
         let id = session.id.clone();
+        let reserved = self.reservation(&session.config, &session.labels);
         let handle = Arc::new(SessionHandle::with_identity(
             session,
             sid,
             self.journal.get().cloned(),
+            reserved,
         ));
         handle.set_last_lsn(last_lsn);
-        self.map_write()
+        let mut map = self.map_write();
+        if let Some(old) = map
             .entry(tenant.to_owned())
             .or_default()
-            .insert(id, handle.clone());
+            .insert(id, handle.clone())
+        {
+            self.release(&old);
+        }
+        self.reserved_bytes.fetch_add(reserved, Ordering::SeqCst);
         handle
+    }
+
+    /// Give back the reservation of a session just taken out of the map (map lock held).
+    fn release(&self, handle: &SessionHandle) {
+        self.reserved_bytes
+            .fetch_sub(handle.reserved_bytes, Ordering::SeqCst);
     }
 
     /// Remove the recovered session `handle` (a logged delete), leaving a newer one of the
@@ -175,7 +208,9 @@ impl SessionStore {
         let mut map = self.map_write();
         for own in map.values_mut() {
             if own.get(handle.id()).is_some_and(|h| h.sid == handle.sid) {
-                own.remove(handle.id());
+                if let Some(removed) = own.remove(handle.id()) {
+                    self.release(&removed);
+                }
             }
         }
         map.retain(|_, own| !own.is_empty());
@@ -231,9 +266,7 @@ impl SessionStore {
     pub fn create(&self, tenant: &str, request: CreateSession) -> Result<Arc<SessionHandle>> {
         let config = SessionConfig::resolve(&request.config)?;
         self.check_labels(&request.labels)?;
-        let estimate = config.memory_estimate_bytes()
-            + self.history_len as u64 * HISTORY_ENTRY_BYTES
-            + labels_bytes(&request.labels);
+        let estimate = self.reservation(&config, &request.labels);
         if estimate > self.limits.max_session_bytes {
             return Err(OnlineError::InvalidConfig {
                 field: "w1".into(),
@@ -262,6 +295,18 @@ impl SessionStore {
                 message: format!("{live} sessions are live already"),
             });
         }
+        let reserved = self.reserved_bytes();
+        if reserved.saturating_add(estimate) > self.limits.max_total_session_bytes {
+            return Err(OnlineError::LimitExceeded {
+                limit: "max_total_session_bytes".into(),
+                message: format!(
+                    "the live sessions reserve {reserved} bytes; this one needs {estimate} more, \
+                     past the server's budget of {} bytes (delete sessions, or lower w1 or \
+                     `limits.history_len`)",
+                    self.limits.max_total_session_bytes
+                ),
+            });
+        }
         let mut session = Session::new(id.clone(), request.labels, config);
         session.set_history_len(self.history_len);
         let sid = self.next_sid.fetch_add(1, Ordering::SeqCst);
@@ -275,11 +320,14 @@ impl SessionStore {
                 &session.config,
             ))
         });
-        let handle = Arc::new(SessionHandle::with_identity(session, sid, journal));
+        let handle = Arc::new(SessionHandle::with_identity(
+            session, sid, journal, estimate,
+        ));
         handle.set_last_lsn(lsn);
         map.entry(tenant.to_owned())
             .or_default()
             .insert(id, handle.clone());
+        self.reserved_bytes.fetch_add(estimate, Ordering::SeqCst);
         Ok(handle)
     }
 
@@ -317,6 +365,7 @@ impl SessionStore {
         if own.is_empty() {
             map.remove(tenant);
         }
+        self.release(&handle);
         Ok(self.log_delete(&handle))
     }
 
@@ -341,6 +390,7 @@ impl SessionStore {
                 let keep = !idle(handle);
                 if !keep {
                     expired.push((tenant.clone(), id.clone()));
+                    self.release(handle);
                     self.log_delete(handle);
                 }
                 keep
@@ -405,14 +455,21 @@ pub struct SessionHandle {
     journal: Option<Arc<Journal>>,
     /// LSN of the last logged mutation in the state; written under the session lock.
     last_lsn: AtomicU64,
+    /// What the session holds of the store's `max_total_session_bytes` budget.
+    reserved_bytes: u64,
 }
 
 impl SessionHandle {
     pub fn new(session: Session) -> Self {
-        Self::with_identity(session, 0, None)
+        Self::with_identity(session, 0, None, 0)
     }
 
-    fn with_identity(session: Session, sid: u64, journal: Option<Arc<Journal>>) -> Self {
+    fn with_identity(
+        session: Session,
+        sid: u64,
+        journal: Option<Arc<Journal>>,
+        reserved_bytes: u64,
+    ) -> Self {
         let (updates, _) = watch::channel(session.schedule().clone());
         SessionHandle {
             id: session.id.clone(),
@@ -421,6 +478,7 @@ impl SessionHandle {
             updates,
             journal,
             last_lsn: AtomicU64::new(0),
+            reserved_bytes,
         }
     }
 
@@ -538,6 +596,7 @@ mod tests {
             max_session_bytes: 64 * 1024 * 1024,
             max_labels: 4,
             max_label_bytes: 32,
+            max_total_session_bytes: u64::MAX,
         }))
     }
 
@@ -601,6 +660,54 @@ mod tests {
             create(&store, json!({})),
             Err(OnlineError::LimitExceeded { limit, .. }) if limit == "max_sessions"
         ));
+    }
+
+    #[test]
+    fn sessions_reserve_their_full_size_against_the_total_budget() {
+        let limits = |budget: u64| StoreLimits {
+            max_sessions: 100,
+            max_session_bytes: u64::MAX,
+            max_labels: 4,
+            max_label_bytes: 32,
+            max_total_session_bytes: budget,
+        };
+        let probe = SessionStore::new(limits(u64::MAX)).with_history_len(100);
+        create(&probe, json!({"id": "one"})).unwrap();
+        let one = probe.reserved_bytes();
+        // full windows and a full ring, though nothing was ingested yet
+        let config = SessionConfig::resolve(&SessionConfigInput::default()).unwrap();
+        assert_eq!(
+            one,
+            config.memory_estimate_bytes() + 100 * HISTORY_ENTRY_BYTES
+        );
+        probe.delete("", "one").unwrap();
+        assert_eq!(
+            probe.reserved_bytes(),
+            0,
+            "a delete gives the reservation back"
+        );
+
+        // room for two and a half default sessions: the third is refused, by name
+        let store = SessionStore::new(limits(one * 5 / 2)).with_history_len(100);
+        create(&store, json!({"id": "a"})).unwrap();
+        create(&store, json!({"id": "b"})).unwrap();
+        assert!(matches!(
+            create(&store, json!({"id": "c"})),
+            Err(OnlineError::LimitExceeded { limit, .. }) if limit == "max_total_session_bytes"
+        ));
+        // a smaller session still fits; labels count in what it reserves
+        create(
+            &store,
+            json!({"id": "small", "config": {"w1": 100, "w2": 300, "h": 50}}),
+        )
+        .unwrap();
+        store.delete("", "a").unwrap();
+        create(&store, json!({"id": "c"})).unwrap();
+        // expiry gives reservations back too
+        let before = store.reserved_bytes();
+        assert!(before > 0);
+        assert_eq!(store.expire_idle(u64::MAX, 0).len(), 3);
+        assert_eq!(store.reserved_bytes(), 0);
     }
 
     #[test]
@@ -730,6 +837,7 @@ mod tests {
             max_session_bytes: 64 * 1024 * 1024,
             max_labels: 4,
             max_label_bytes: 32,
+            max_total_session_bytes: u64::MAX,
         })
         .with_history_len(3);
         let h = create(&store, json!({"config": {"h": 1, "w1": 2, "w2": 2}})).unwrap();
