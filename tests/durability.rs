@@ -1,7 +1,9 @@
 //! Durability with the real binary: `kill -9` in the middle of an ingest stream, restart on the
 //! same `server.data_dir`, and every acknowledged batch is there, with a history, schedule and
 //! counters identical to an uninterrupted run fed the same batches; the same with a torn or
-//! corrupt last record of the log.
+//! corrupt last record of the log, an NDJSON stream cut mid-line, and certificate jobs.
+
+mod common;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -512,4 +514,159 @@ async fn deleted_sessions_stay_deleted_and_a_reused_id_is_a_new_session_after_re
     assert_eq!(ids, ["kept", "reborn"]);
     assert_eq!(batches_present(&server.base, "kept").await, 10);
     assert_eq!(batches_present(&server.base, "reborn").await, 3);
+}
+
+/// Batches `from..to` of session `seed` as NDJSON lines.
+fn ndjson(seed: u64, from: u64, to: u64) -> Vec<u8> {
+    let mut text = String::new();
+    for i in from..to {
+        text.push_str(&batch(seed, i).to_string());
+        text.push('\n');
+    }
+    text.into_bytes()
+}
+
+async fn step_of(base: &str, id: &str) -> u64 {
+    let client = reqwest::Client::new();
+    get(&client, format!("{base}/v1/sessions/{id}/schedule")).await["step"]
+        .as_u64()
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_ndjson_stream_cut_by_kill_9_comes_back_as_a_whole_line_prefix() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = Server::start(Some(dir.path()), "never");
+    let base = server.base.clone();
+    let client = reqwest::Client::new();
+    post(&client, format!("{base}/v1/sessions"), &session_body("nd"))
+        .await
+        .unwrap();
+    // one whole stream, acknowledged
+    let answer = client
+        .post(format!("{base}/v1/sessions/nd/transitions"))
+        .header("content-type", "application/x-ndjson")
+        .body(ndjson(0, 0, 20))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(answer.status(), 200, "{}", answer.text().await.unwrap());
+
+    // a second stream, line by line; the kill comes with ten more lines applied and half a line
+    // in flight, before the stream is answered
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<Vec<u8>, std::io::Error>>(4);
+    let body = reqwest::Body::wrap_stream(tokio_stream::wrappers::ReceiverStream::new(rx));
+    let request = client
+        .post(format!("{base}/v1/sessions/nd/transitions"))
+        .header("content-type", "application/x-ndjson")
+        .body(body)
+        .send();
+    let answered = tokio::spawn(request);
+    for i in 20..30 {
+        tx.send(Ok(ndjson(0, i, i + 1))).await.unwrap();
+        let deadline = std::time::Instant::now() + Duration::from_secs(60);
+        while step_of(&base, "nd").await < (i + 1) * BATCH {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "line {i} was not applied"
+            );
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+    let half = ndjson(0, 30, 31);
+    tx.send(Ok(half[..half.len() / 2].to_vec())).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    server.kill9();
+    assert!(
+        answered.await.unwrap().is_err(),
+        "the cut stream was never answered"
+    );
+    drop(tx);
+
+    let server = Server::start(Some(dir.path()), "never");
+    let batches = batches_present(&server.base, "nd").await;
+    assert!(
+        (20..=30).contains(&batches),
+        "the acknowledged stream is there and no line past the last applied one: {batches}"
+    );
+    let (_reference, expected) = reference("nd", 0, batches).await;
+    assert_eq!(state_of(&server.base, "nd").await, expected);
+}
+
+async fn certificate(base: &str, id: &str) -> Value {
+    get(
+        &reqwest::Client::new(),
+        format!("{base}/v1/certificates/{id}"),
+    )
+    .await
+}
+
+/// Poll certificate `id` until it is done or failed.
+async fn finished_certificate(base: &str, id: &str) -> Value {
+    let deadline = std::time::Instant::now() + Duration::from_secs(300);
+    loop {
+        let job = certificate(base, id).await;
+        if matches!(job["status"].as_str(), Some("done" | "failed")) {
+            return job;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{id} did not finish: {job}"
+        );
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn certificates_survive_kill_9_finished_ones_as_they_were_running_ones_run_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = Server::start(Some(dir.path()), "always");
+    let client = reqwest::Client::new();
+    let submit = |base: String, path: Value| {
+        let client = client.clone();
+        async move {
+            post(&client, format!("{base}/v1/certificates"), &path)
+                .await
+                .unwrap()["id"]
+                .as_str()
+                .unwrap()
+                .to_owned()
+        }
+    };
+    let quick = common::dense_path(6, 3, json!({"grid": 4, "refine": 2}));
+    let slow = common::dense_path(40, 9, json!({"grid": 16, "refine": 32}));
+    let done_id = submit(server.base.clone(), quick).await;
+    let done = finished_certificate(&server.base, &done_id).await;
+    assert_eq!(done["status"], "done", "{done}");
+    let running_id = submit(server.base.clone(), slow.clone()).await;
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while certificate(&server.base, &running_id).await["status"] != "running" {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the slow job never started"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    server.kill9();
+
+    let server = Server::start(Some(dir.path()), "always");
+    assert_eq!(
+        certificate(&server.base, &done_id).await,
+        done,
+        "a finished certificate comes back exactly as it was served"
+    );
+    // the interrupted one was queued again and runs to the certificate a fresh server computes
+    let again = finished_certificate(&server.base, &running_id).await;
+    assert_eq!(again["status"], "done", "{again}");
+    let fresh = Server::start(None, "always");
+    let fresh_id = submit(fresh.base.clone(), slow).await;
+    let mut expected = finished_certificate(&fresh.base, &fresh_id).await;
+    let mut again = again;
+    // the fields that depend on the machine's speed
+    for job in [&mut again, &mut expected] {
+        let meta = job["result"]["meta"].as_object_mut().unwrap();
+        meta.remove("wall_ms");
+        meta.remove("phases_ms");
+    }
+    assert_eq!(again["result"], expected["result"]);
 }

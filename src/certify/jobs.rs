@@ -902,6 +902,7 @@ fn persist_outcome(
     id: &str,
     result: Option<&Certificate>,
     error: Option<&JobFailure>,
+    finished_ms: u64,
 ) {
     let saved = {
         let state = lock(shared);
@@ -916,7 +917,7 @@ fn persist_outcome(
             owner: job.owner.clone(),
             submitted_ms: job.submitted_ms,
             started_ms: job.started_ms,
-            finished_ms: Some(now_ms()),
+            finished_ms: Some(finished_ms),
             xi: job.report.xi,
             error: error.map(|e| SavedFailure {
                 code: e.code.to_owned(),
@@ -990,8 +991,17 @@ fn worker(shared: Arc<Shared>) {
             }
         };
         let keep = shared.keep_finished.load(Ordering::Relaxed);
+        // one reading, so the job served now and the job read back after a restart agree
+        let finished_ms = now_ms();
         if let Some(persist) = shared.persist.get() {
-            persist_outcome(&shared, persist, &id, result.as_deref(), error.as_ref());
+            persist_outcome(
+                &shared,
+                persist,
+                &id,
+                result.as_deref(),
+                error.as_ref(),
+                finished_ms,
+            );
         }
         let (outcome, waiters, snapshot, in_flight) = {
             let mut state = lock(&shared);
@@ -1007,7 +1017,7 @@ fn worker(shared: Arc<Shared>) {
                         job.status = JobStatus::Failed;
                         JobOutcome::Failed
                     };
-                    job.finished_ms = Some(now_ms());
+                    job.finished_ms = Some(finished_ms);
                     job.result = result;
                     job.error = error;
                     let waiters = std::mem::take(&mut job.waiters);
