@@ -37,6 +37,10 @@ const HEADER: usize = 8;
 const TRAILER: usize = 8;
 /// A frame claiming more than this is corrupt, not a record (bodies are capped well below).
 pub const MAX_FRAME: usize = 1 << 31;
+/// Appends wait while this much is buffered and not yet taken by the writer, so a disk that
+/// falls behind slows the writers down instead of growing the buffer without bound (an NDJSON
+/// stream, for one, appends line after line without waiting for each to be written).
+pub const MAX_PENDING_BYTES: usize = 64 << 20;
 
 /// The CRC of a payload, computed outside any lock; [`frame_into`] adds the LSN.
 pub fn payload_crc(payload: &[u8]) -> crc32fast::Hasher {
@@ -186,6 +190,11 @@ struct Pending {
 struct Shared {
     pending: Mutex<Pending>,
     wake: Condvar,
+    /// Signalled each time the writer takes the buffer.
+    drained: Condvar,
+    max_pending: usize,
+    /// Appends that had to wait for the writer (see [`MAX_PENDING_BYTES`]).
+    waits: std::sync::atomic::AtomicU64,
     commit: watch::Sender<Commit>,
     policy: FsyncPolicy,
     dir: PathBuf,
@@ -206,6 +215,16 @@ pub struct Wal {
 impl Wal {
     /// Start a new segment in `dir` (created if missing) whose first record will be `next_lsn`.
     pub fn open(dir: &Path, next_lsn: Lsn, policy: FsyncPolicy) -> io::Result<Wal> {
+        Self::open_bounded(dir, next_lsn, policy, MAX_PENDING_BYTES)
+    }
+
+    /// [`Wal::open`] with appends waiting once `max_pending` bytes are buffered.
+    pub fn open_bounded(
+        dir: &Path,
+        next_lsn: Lsn,
+        policy: FsyncPolicy,
+        max_pending: usize,
+    ) -> io::Result<Wal> {
         std::fs::create_dir_all(dir)?;
         let file = create_segment(dir, next_lsn)?;
         let last = next_lsn - 1;
@@ -223,6 +242,9 @@ impl Wal {
                 closing: false,
             }),
             wake: Condvar::new(),
+            drained: Condvar::new(),
+            max_pending,
+            waits: Default::default(),
             commit,
             policy,
             dir: dir.to_owned(),
@@ -245,8 +267,19 @@ impl Wal {
 
     /// Queue `payload` (with `crc = payload_crc(payload)`) and return its LSN. The caller orders
     /// its appends by holding its own lock around the mutation and this call.
+    /// Waits while the buffer is full ([`MAX_PENDING_BYTES`]) until the writer takes it.
     pub fn append(&self, payload: &[u8], crc: &crc32fast::Hasher) -> Lsn {
         let mut pending = self.shared.lock();
+        while pending.buf.len() >= self.shared.max_pending && !pending.closing {
+            self.shared
+                .waits
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            pending = self
+                .shared
+                .drained
+                .wait(pending)
+                .unwrap_or_else(|e| e.into_inner());
+        }
         let lsn = pending.next_lsn;
         pending.next_lsn += 1;
         let before = pending.buf.len();
@@ -255,6 +288,11 @@ impl Wal {
         drop(pending);
         self.shared.wake.notify_one();
         lsn
+    }
+
+    /// Appends so far that waited for the writer to take a full buffer.
+    pub fn backpressure_waits(&self) -> u64 {
+        self.shared.waits.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The LSN the next append will get.
@@ -317,6 +355,7 @@ impl Wal {
     pub fn close(&self) {
         self.shared.lock().closing = true;
         self.shared.wake.notify_one();
+        self.shared.drained.notify_all();
         let writer = self.writer.lock().unwrap_or_else(|e| e.into_inner()).take();
         if let Some(writer) = writer {
             let _ = writer.join();
@@ -381,6 +420,7 @@ fn write_loop(shared: &Shared, mut file: File, mut written: Lsn) {
             if rotate.is_some() {
                 pending.since_rotation = 0;
             }
+            shared.drained.notify_all();
             (buf, pending.next_lsn - 1, rotate, pending.closing)
         };
         if failed.is_none() && !buf.is_empty() {
@@ -550,6 +590,32 @@ mod tests {
                 assert_eq!(wal.commit().synced, 400);
             }
         }
+    }
+
+    #[test]
+    fn appends_wait_for_the_writer_once_the_buffer_is_full_and_lose_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        // a bound of one byte: every append meets a buffer the writer has not taken yet
+        let wal = Arc::new(Wal::open_bounded(dir.path(), 1, FsyncPolicy::Never, 1).unwrap());
+        let threads: Vec<_> = (0..4u8)
+            .map(|t| {
+                let wal = wal.clone();
+                std::thread::spawn(move || {
+                    for i in 0..250u8 {
+                        let payload = [t, i];
+                        wal.append(&payload, &payload_crc(&payload));
+                    }
+                })
+            })
+            .collect();
+        for thread in threads {
+            thread.join().unwrap();
+        }
+        assert!(wal.backpressure_waits() > 0, "no append waited");
+        wal.close();
+        let records = read_dir_records(dir.path());
+        assert_eq!(records.len(), 1000);
+        assert!(records.iter().zip(1..).all(|((lsn, _), want)| *lsn == want));
     }
 
     #[test]
