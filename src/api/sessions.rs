@@ -1,5 +1,10 @@
 //! Sessions (SPEC §1.6): create, list, read and delete, plus the router of every session route.
 //!
+//! A session is created two ways with the same answer: `POST /v1/sessions` with the id (or none)
+//! in the body, and `PUT /v1/sessions/{id}` with the id in the path. The second exists for
+//! sharded deployments: a proxy that routes by a hash of the id (deploy/nginx, deploy/k8s) can
+//! read a path but not a JSON body, so behind one every session is created by `PUT`.
+//!
 //! The per-session resources live in sibling modules: [`crate::api::ingest`] (transitions and
 //! Q snapshots) and [`crate::api::schedule`] (schedule, long-poll, Server-Sent Events, history).
 //! Bodies are read and decoded by [`crate::api::extract`], like on every route.
@@ -7,20 +12,22 @@
 use axum::extract::{Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use utoipa_axum::{router::OpenApiRouter, routes};
 
 use crate::api::auth::Sessions;
 use crate::api::extract::{decode, json_body, Path};
 use crate::api::{ApiError, Json};
-use crate::online::{CreateSession, OnlineError, SessionConfig, SessionSummary};
+use crate::online::{
+    CreateSession, OnlineError, SessionConfig, SessionConfigInput, SessionSummary,
+};
 use crate::state::AppState;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(create_session, list_sessions))
-        .routes(routes!(get_session, delete_session))
+        .routes(routes!(get_session, delete_session, put_session))
         .routes(routes!(crate::api::ingest::post_transitions))
         .routes(routes!(crate::api::ingest::post_q_snapshot))
         .routes(routes!(crate::api::schedule::get_schedule))
@@ -76,19 +83,87 @@ pub async fn create_session(
     request: Request,
 ) -> Result<Response, ApiError> {
     let bytes = json_body(request).await?;
-    let create: CreateSession = if bytes.iter().all(u8::is_ascii_whitespace) {
-        CreateSession::default()
-    } else {
-        // A well-formed body of the wrong shape is a bad config here (400, field named); a
-        // non-finite number stays the 422 `invalid_input` it is on every route.
-        decode(&bytes).map_err(|mut e| {
-            if e.code == "invalid_json" {
-                e.status = StatusCode::BAD_REQUEST;
-                e.code = "invalid_config";
-            }
-            e
-        })?
+    let create: CreateSession = decode_create(&bytes)?;
+    create_and_answer(&state, &sessions, create).await
+}
+
+/// The `PUT /v1/sessions/{id}` body: `POST`'s without `id`, which the path carries.
+#[derive(Debug, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateSessionAt {
+    /// Any fields of SPEC §1.1; omitted ones take the defaults.
+    #[serde(default)]
+    pub config: SessionConfigInput,
+    #[serde(default)]
+    pub labels: std::collections::BTreeMap<String, String>,
+    /// Read only to refuse it by name (the id is the path's); not part of the schema.
+    #[serde(default)]
+    #[schema(ignore)]
+    id: Option<serde::de::IgnoredAny>,
+}
+
+/// Create the session named by the path: `{config?, labels?}` → 201 with the same answer as
+/// `POST /v1/sessions`. The id in the path is what a hashing proxy routes on, so behind one
+/// (deploy/nginx, deploy/k8s) sessions are created this way.
+#[utoipa::path(put, path = "/v1/sessions/{id}", tag = "sessions",
+    params(("id" = String, Path, description = "the new session's id: 1–128 characters of `[A-Za-z0-9._-]`")),
+    request_body(content = CreateSessionAt, description = "`{config?, labels?}` (SPEC §1.1); an empty body takes every default; an `id` in the body is refused (the path names the session)", content_type = "application/json"),
+    responses(
+        (status = 201, description = "`{id, config, labels, schedule, derived_bounds}`, as `POST /v1/sessions`", body = CreatedSession),
+        (status = 400, description = "bad config or bad id; `field` names it (`id` also when the body carries one)"),
+        (status = 409, description = "the id exists (`session_exists`, as `POST` answers)"),
+        (status = 415, description = "not `application/json`"),
+        (status = 429, description = "session cap reached"),
+    ))]
+pub async fn put_session(
+    State(state): State<AppState>,
+    sessions: Sessions,
+    Path(id): Path<String>,
+    request: Request,
+) -> Result<Response, ApiError> {
+    let bytes = json_body(request).await?;
+    let at: CreateSessionAt = decode_create(&bytes)?;
+    if at.id.is_some() {
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "invalid_config",
+            format!(
+                "the session id is the path's (`PUT /v1/sessions/{id}`): leave `id` out of the \
+                 body, or create with `POST /v1/sessions`"
+            ),
+        )
+        .with_field("id"));
+    }
+    let create = CreateSession {
+        id: Some(id),
+        config: at.config,
+        labels: at.labels,
     };
+    create_and_answer(&state, &sessions, create).await
+}
+
+/// A creation body: empty means every default. A well-formed body of the wrong shape is a bad
+/// config here (400, field named); a non-finite number stays the 422 `invalid_input` it is on
+/// every route.
+fn decode_create<T: serde::de::DeserializeOwned + Default>(bytes: &[u8]) -> Result<T, ApiError> {
+    if bytes.iter().all(u8::is_ascii_whitespace) {
+        return Ok(T::default());
+    }
+    decode(bytes).map_err(|mut e| {
+        if e.code == "invalid_json" {
+            e.status = StatusCode::BAD_REQUEST;
+            e.code = "invalid_config";
+        }
+        e
+    })
+}
+
+/// Create, wait until the creation is durable, record the base schedule's series, answer 201.
+async fn create_and_answer(
+    state: &AppState,
+    sessions: &Sessions,
+    create: CreateSession,
+) -> Result<Response, ApiError> {
     let input = create.config.clone();
     let handle = sessions.create(create).map_err(create_error)?;
     handle.durable(handle.last_lsn()).await?;

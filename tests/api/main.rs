@@ -6,6 +6,7 @@ mod common;
 
 mod auth;
 mod certificate_limits;
+mod create_by_path;
 mod helpers;
 mod http_layer;
 mod ingest;

@@ -229,7 +229,7 @@ async fn the_openapi_document_lists_every_route_the_router_serves() {
     let paths = doc["paths"].as_object().expect("paths");
     let expected: [(&str, &[&str]); 8] = [
         ("/v1/sessions", &["get", "post"]),
-        ("/v1/sessions/{id}", &["get", "delete"]),
+        ("/v1/sessions/{id}", &["get", "put", "delete"]),
         ("/v1/sessions/{id}/transitions", &["post"]),
         ("/v1/sessions/{id}/q-snapshots", &["post"]),
         ("/v1/sessions/{id}/schedule", &["get"]),
@@ -256,6 +256,7 @@ async fn the_openapi_document_lists_every_route_the_router_serves() {
         "QSnapshot",
         "SessionDetail",
         "CreateSession",
+        "CreateSessionAt",
     ] {
         assert!(schemas.contains_key(schema), "no schema {schema}");
     }
