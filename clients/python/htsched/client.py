@@ -275,35 +275,61 @@ class Client:
         config: Optional[Mapping[str, Any]] = None,
         id: Optional[str] = None,
         labels: Optional[Mapping[str, str]] = None,
+        *,
+        put: Optional[bool] = None,
     ) -> "Session":
-        """``POST /v1/sessions``: create a session (one learner).
+        """Create a session (one learner): ``PUT /v1/sessions/{id}`` when an id is given,
+        ``POST /v1/sessions`` otherwise. Both answer the same.
 
         Args:
             config: any fields of SPEC §1.1 (``{"preset": "robust", "w1": 200, ...}``); omitted
                 fields take the server's defaults. The resolved config is ``session.config``.
-            id: the session id (default: the server picks one).
+            id: the session id (default: the server picks one). Behind a proxy that shards
+                sessions by id (``deploy/nginx``, ``deploy/k8s``) name it: only the path of a
+                ``PUT`` can be routed, and the proxy refuses ``POST /v1/sessions``.
             labels: free-form string labels.
+            put: ``None`` (default): ``PUT`` when ``id`` is given, else ``POST``; ``True``:
+                always ``PUT`` (``id`` is then required); ``False``: always ``POST``, with the
+                id in the body (servers older than ``PUT /v1/sessions/{id}``).
 
         Returns:
             a :class:`Session` whose ``created`` is the full 201 answer
-            ``{id, config, labels, schedule}``.
+            ``{id, config, labels, schedule, derived_bounds}``.
 
         Raises:
             Conflict: ``session_exists``, the id is taken.
-            BadRequest: ``invalid_config``; ``field`` names the config field (``config.w2``).
+            BadRequest: ``invalid_config``; ``field`` names the config field (``config.w2``),
+                or ``id`` for an id outside 1–128 characters of ``[A-Za-z0-9._-]``.
             RateLimited: the server's session cap (after the retries).
+            ValueError: ``put=True`` without an ``id``.
 
-        Not resent after the request was written (a dropped connection raises
-        :class:`ConnectionFailed`; look the id up with :meth:`get_session`).
+        Not resent after the request was written, ``PUT`` included (a resent creation that had
+        been applied would answer 409): a dropped connection raises :class:`ConnectionFailed`;
+        look the id up with :meth:`get_session`.
         """
+        if put is None:
+            put = id is not None
+        if put and id is None:
+            raise ValueError("create_session(put=True) needs an id: the PUT path names the session")
         body: Dict[str, Any] = {}
-        if id is not None:
+        if id is not None and not put:
             body["id"] = id
         if config is not None:
             body["config"] = dict(config)
         if labels is not None:
             body["labels"] = dict(labels)
-        created = self._post_json("/v1/sessions", body)
+        if put:
+            assert id is not None
+            response = self._transport.request(
+                "PUT",
+                f"/v1/sessions/{_quote(id)}",
+                body=_encode.dumps(body),
+                content_type="application/json",
+                idempotent=False,
+            )
+            created = response.json()
+        else:
+            created = self._post_json("/v1/sessions", body)
         return Session(self, created["id"], created=created)
 
     def session(self, id: str) -> "Session":
