@@ -73,9 +73,7 @@ async fn putting_an_existing_id_is_the_same_conflict_post_gives_and_changes_noth
         Some(&json!({"config": {"w1": 300, "w2": 600, "h": 100}})),
     )
     .await;
-    let (post_status, post_conflict) = app
-        .post_json("/v1/sessions", &json!({"id": "run-1"}))
-        .await;
+    let (post_status, post_conflict) = app.post_json("/v1/sessions", &json!({"id": "run-1"})).await;
     assert_eq!(put_status, 409, "{put_conflict}");
     assert_eq!(post_status, 409, "{post_conflict}");
     assert_eq!(put_conflict, post_conflict, "one conflict answer for both");
@@ -163,23 +161,26 @@ async fn a_bad_put_is_refused_naming_the_problem_and_creates_nothing() {
             "invalid_config",
             "confg",
         ),
-        (
-            "bad%20id".into(),
-            json!({}),
-            400,
-            "invalid_config",
-            "id",
-        ),
+        ("bad%20id".into(), json!({}), 400, "invalid_config", "id"),
         (long, json!({}), 400, "invalid_config", "id"),
     ];
     for (id, body, status, code, field) in cases {
-        let (got, answer) = call(&app, Method::PUT, &format!("/v1/sessions/{id}"), Some(&body)).await;
+        let (got, answer) = call(
+            &app,
+            Method::PUT,
+            &format!("/v1/sessions/{id}"),
+            Some(&body),
+        )
+        .await;
         assert_eq!(got, status, "PUT {id} {body} → {answer}");
         assert_eq!(answer["error"]["code"], code, "{answer}");
         let named = answer["error"]["field"]
             .as_str()
             .unwrap_or_else(|| panic!("no field: {answer}"));
-        assert!(named.contains(field), "{body}: field `{named}` should name `{field}`");
+        assert!(
+            named.contains(field),
+            "{body}: field `{named}` should name `{field}`"
+        );
         assert!(
             !answer["error"]["message"].as_str().unwrap_or("").is_empty(),
             "{answer}"
@@ -193,7 +194,10 @@ async fn a_bad_put_is_refused_naming_the_problem_and_creates_nothing() {
     )
     .await;
     let message = with_id["error"]["message"].as_str().unwrap();
-    assert!(message.contains("path"), "says the id is the path's: {message}");
+    assert!(
+        message.contains("path"),
+        "says the id is the path's: {message}"
+    );
 
     // No content type, or another one: 415 as on POST.
     let response = app
@@ -216,7 +220,10 @@ async fn a_bad_put_is_refused_naming_the_problem_and_creates_nothing() {
     let (status, body) = app
         .post_raw("/v1/sessions", "application/json", b"{".to_vec())
         .await;
-    assert_eq!((status, body["error"]["code"].as_str()), (400, Some("malformed_json")));
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (400, Some("malformed_json"))
+    );
     let response = app
         .client
         .put(app.url("/v1/sessions/half"))
