@@ -4,7 +4,7 @@
 //! cargo run --release --example load -- [--addr 127.0.0.1:PORT] [--batches 200] [--batch 4096]
 //!     [--writers 2] [--sessions 1000] [--gets 20000] [--readers 4] [--max-secs 60]
 //!     [--flood-writers 2] [--max-flood-p99-ms 5]
-//!     [--tenant-parallelism 0]
+//!     [--tenant-parallelism 0] [--durable] [--skip-tenants]
 //! ```
 //!
 //! Without `--addr` it starts the real server in-process on 127.0.0.1:0 (same runtime, so the
@@ -21,6 +21,13 @@
 //!     `--tenant-parallelism` sets `limits.tenant_parallelism` (0: all cores but one). (An absolute
 //!     bound: the p99 alone is a few tens of µs, so a ratio to it mostly measures the noise.)
 //! Each phase stops after its count or after `--max-secs`, whichever comes first.
+//!
+//! `--durable` gives the in-process server a fresh `server.data_dir` (a temporary directory,
+//! removed at the end) with the default `storage.fsync = "interval"`, as a replica runs in
+//! deploy/: phases (a) and (b) then pay the write-ahead log, and the script prints the
+//! process's peak RSS (server and client share the process) and the data directory's size.
+//! This is what the capacity table (docs/capacity.md) is made from. `--skip-tenants` leaves
+//! out phase (c).
 
 use std::time::{Duration, Instant};
 
@@ -40,6 +47,8 @@ struct Args {
     flood_writers: usize,
     max_flood_p99_ms: f64,
     tenant_parallelism: usize,
+    durable: bool,
+    skip_tenants: bool,
 }
 
 fn parse_args() -> Args {
@@ -55,6 +64,8 @@ fn parse_args() -> Args {
         flood_writers: 2,
         max_flood_p99_ms: 5.0,
         tenant_parallelism: 0,
+        durable: false,
+        skip_tenants: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -72,6 +83,8 @@ fn parse_args() -> Args {
             "--tenant-parallelism" => {
                 args.tenant_parallelism = value().parse().expect("--tenant-parallelism N")
             }
+            "--durable" => args.durable = true,
+            "--skip-tenants" => args.skip_tenants = true,
             "--max-flood-p99-ms" => {
                 args.max_flood_p99_ms = value().parse().expect("--max-flood-p99-ms X")
             }
@@ -146,6 +159,33 @@ async fn post_batch_as(client: &reqwest::Client, url: &str, body: &str, token: O
     assert_eq!(status, 200, "{}", String::from_utf8_lossy(&bytes));
 }
 
+/// The process's peak resident set (VmHWM), 0 where /proc is not available.
+fn peak_rss_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|status| {
+            status
+                .lines()
+                .find(|line| line.starts_with("VmHWM:"))
+                .and_then(|line| line.split_whitespace().nth(1)?.parse::<u64>().ok())
+        })
+        .map_or(0, |kib| kib * 1024)
+}
+
+/// Bytes of the files under `dir`, recursively.
+fn folder_bytes(dir: &std::path::Path) -> u64 {
+    let mut total = 0;
+    for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let Ok(meta) = entry.metadata() else { continue };
+        if meta.is_dir() {
+            total += folder_bytes(&entry.path());
+        } else {
+            total += meta.len();
+        }
+    }
+    total
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     let index = ((sorted.len() as f64 - 1.0) * q).round() as usize;
     sorted[index.min(sorted.len() - 1)]
@@ -174,11 +214,29 @@ async fn start_server(config: htsched::config::Config) -> (String, Running) {
 async fn main() {
     let args = parse_args();
     let deadline = Duration::from_secs(args.max_secs);
+    assert!(
+        !(args.durable && args.addr.is_some()),
+        "--durable configures the in-process server; give the external one its own data_dir"
+    );
+    let data_dir = args.durable.then(|| {
+        let dir = std::env::temp_dir().join(format!("htsched-load-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("data dir");
+        dir
+    });
     let (base, _server) = match &args.addr {
         Some(addr) => (format!("http://{addr}"), None),
         None => {
             let mut config = htsched::config::Config::default();
             config.server.bind = "127.0.0.1:0".into();
+            config.server.data_dir = data_dir.clone();
+            if let Some(dir) = &data_dir {
+                println!(
+                    "durability on: data_dir {}, fsync {:?} every {} ms",
+                    dir.display(),
+                    config.storage.fsync,
+                    config.storage.fsync_interval_ms
+                );
+            }
             let (base, server) = start_server(config).await;
             (base, Some(server))
         }
@@ -298,9 +356,24 @@ async fn main() {
         percentile(&latencies, 0.99),
         latencies.last().copied().unwrap_or(f64::NAN)
     );
+    println!(
+        "    process peak RSS {:.0} MiB (server and client), {} live sessions{}",
+        peak_rss_bytes() as f64 / (1 << 20) as f64,
+        args.sessions + args.writers,
+        data_dir.as_ref().map_or(String::new(), |dir| format!(
+            ", data_dir {:.1} MiB",
+            folder_bytes(dir) as f64 / (1 << 20) as f64
+        ))
+    );
     if let Some((tx, server)) = _server {
         let _ = tx.send(());
         let _ = server.await;
+        if let Some(dir) = &data_dir {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+        if args.skip_tenants {
+            return;
+        }
         if !tenant_isolation(&client, &args).await {
             std::process::exit(1);
         }
