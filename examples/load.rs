@@ -4,13 +4,16 @@
 //! cargo run --release --example load -- [--addr 127.0.0.1:PORT] [--batches 200] [--batch 4096]
 //!     [--writers 2] [--sessions 1000] [--gets 20000] [--readers 4] [--max-secs 60]
 //!     [--flood-writers 2] [--max-flood-p99-ms 5]
-//!     [--tenant-parallelism 0]
+//!     [--tenant-parallelism 0] [--protobuf] [--sizes 4096,65536] [--throughput-only]
 //! ```
 //!
 //! Without `--addr` it starts the real server in-process on 127.0.0.1:0 (same runtime, so the
 //! figures include both sides of the socket on the same cores). Three phases:
 //! (a) tabular transitions per second end to end with JSON batches of `--batch` rows, `--writers`
-//!     sessions fed in parallel (one session's batches are serialised by its mutex anyway);
+//!     sessions fed in parallel (one session's batches are serialised by its mutex anyway); with
+//!     `--protobuf` the same batches also as `application/x-protobuf` bodies (answers asked in
+//!     protobuf), in the same run, for every batch size of `--sizes` (default: `--batch`), and
+//!     the ratio protobuf / JSON; `--throughput-only` stops after this phase;
 //! (b) `GET /v1/sessions/{id}/schedule` latency, p50/p99, over `--sessions` live sessions while
 //!     a writer keeps ingesting small batches into them round-robin.
 //! (c) tenant isolation (in-process only): a second server with authentication and two tenants;
@@ -40,6 +43,9 @@ struct Args {
     flood_writers: usize,
     max_flood_p99_ms: f64,
     tenant_parallelism: usize,
+    protobuf: bool,
+    sizes: Vec<usize>,
+    throughput_only: bool,
 }
 
 fn parse_args() -> Args {
@@ -55,6 +61,9 @@ fn parse_args() -> Args {
         flood_writers: 2,
         max_flood_p99_ms: 5.0,
         tenant_parallelism: 0,
+        protobuf: false,
+        sizes: Vec::new(),
+        throughput_only: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -75,6 +84,14 @@ fn parse_args() -> Args {
             "--max-flood-p99-ms" => {
                 args.max_flood_p99_ms = value().parse().expect("--max-flood-p99-ms X")
             }
+            "--protobuf" => args.protobuf = true,
+            "--throughput-only" => args.throughput_only = true,
+            "--sizes" => {
+                args.sizes = value()
+                    .split(',')
+                    .map(|n| n.trim().parse().expect("--sizes N,N,.."))
+                    .collect()
+            }
             other => panic!("unknown flag {other}"),
         }
     }
@@ -83,12 +100,16 @@ fn parse_args() -> Args {
         .as_deref()
         .is_none_or(|a| a.starts_with("127.0.0.1:") || a.starts_with("localhost:"));
     assert!(addr_ok, "loopback addresses only");
+    if args.sizes.is_empty() {
+        args.sizes = vec![args.batch];
+    }
     args
 }
 
-/// A tabular batch body without `t` (numbered after the session's step), so one body can be
-/// posted again and again: 100 states × 4 actions, a noisy random walk.
-fn batch_body(rows: usize, seed: u64) -> String {
+/// The columns of [`batch_body`]: s, a, r, s_next.
+type Columns = (Vec<u64>, Vec<u64>, Vec<f64>, Vec<u64>);
+
+fn batch_columns(rows: usize, seed: u64) -> Columns {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (mut s, mut ss, mut aa, mut rr, mut nn) = (0u64, vec![], vec![], vec![], vec![]);
     for _ in 0..rows {
@@ -100,6 +121,27 @@ fn batch_body(rows: usize, seed: u64) -> String {
         nn.push(next);
         s = next;
     }
+    (ss, aa, rr, nn)
+}
+
+/// The same batch as [`batch_body`], as a protobuf `TransitionBatch`.
+fn batch_protobuf(rows: usize, seed: u64) -> Vec<u8> {
+    use prost::Message;
+    let (s, a_ids, r, s_next) = batch_columns(rows, seed);
+    htsched::wire::pb::TransitionBatch {
+        s,
+        a_ids,
+        r,
+        s_next,
+        ..Default::default()
+    }
+    .encode_to_vec()
+}
+
+/// A tabular batch body without `t` (numbered after the session's step), so one body can be
+/// posted again and again: 100 states × 4 actions, a noisy random walk.
+fn batch_body(rows: usize, seed: u64) -> String {
+    let (ss, aa, rr, nn) = batch_columns(rows, seed);
     json!({"s": ss, "a": aa, "r": rr, "s_next": nn}).to_string()
 }
 
@@ -131,19 +173,81 @@ async fn post_batch(client: &reqwest::Client, url: &str, body: &str) {
 }
 
 async fn post_batch_as(client: &reqwest::Client, url: &str, body: &str, token: Option<&str>) {
+    post_encoded(client, url, Body::Json(body.to_owned()), token).await;
+}
+
+/// A batch body in one of the two encodings.
+#[derive(Clone)]
+enum Body {
+    Json(String),
+    Protobuf(bytes::Bytes),
+}
+
+async fn post_encoded(client: &reqwest::Client, url: &str, body: Body, token: Option<&str>) {
     let mut request = client.post(url);
     if let Some(token) = token {
         request = request.bearer_auth(token);
     }
-    let response = request
-        .header("content-type", "application/json")
-        .body(body.to_owned())
-        .send()
-        .await
-        .expect("ingest");
+    let request = match body {
+        Body::Json(text) => request
+            .header("content-type", "application/json")
+            .body(text),
+        Body::Protobuf(bytes) => request
+            .header("content-type", "application/x-protobuf")
+            .header("accept", "application/x-protobuf")
+            .body(bytes),
+    };
+    let response = request.send().await.expect("ingest");
     let status = response.status();
     let bytes = response.bytes().await.expect("body");
     assert_eq!(status, 200, "{}", String::from_utf8_lossy(&bytes));
+}
+
+/// Phase (a) for one encoding and size: transitions per second over `writers` sessions.
+async fn throughput(
+    client: &reqwest::Client,
+    base: &str,
+    args: &Args,
+    rows: usize,
+    body: Body,
+    tag: &str,
+) -> f64 {
+    let deadline = Duration::from_secs(args.max_secs);
+    for w in 0..args.writers {
+        create(client, base, &format!("tput-{tag}-{w}")).await;
+    }
+    // One warm-up batch per session (connections opened, windows allocated).
+    for w in 0..args.writers {
+        let url = format!("{base}/v1/sessions/tput-{tag}-{w}/transitions");
+        post_encoded(client, &url, body.clone(), None).await;
+    }
+    let started = Instant::now();
+    let mut tasks = Vec::new();
+    for w in 0..args.writers {
+        let (client, body) = (client.clone(), body.clone());
+        let url = format!("{base}/v1/sessions/tput-{tag}-{w}/transitions");
+        let share = args.batches / args.writers + usize::from(w < args.batches % args.writers);
+        tasks.push(tokio::spawn(async move {
+            let mut sent = 0;
+            while sent < share && started.elapsed() < deadline {
+                post_encoded(&client, &url, body.clone(), None).await;
+                sent += 1;
+            }
+            sent
+        }));
+    }
+    let mut sent = 0;
+    for task in tasks {
+        sent += task.await.expect("writer");
+    }
+    let secs = started.elapsed().as_secs_f64();
+    let transitions = sent * rows;
+    let rate = transitions as f64 / secs;
+    println!(
+        "    {tag}: {transitions} transitions in {secs:.2} s = {rate:.0} transitions/s ({:.3} ms per batch per writer)",
+        secs * 1e3 * args.writers as f64 / sent as f64
+    );
+    rate
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -188,44 +292,34 @@ async fn main() {
         .build()
         .expect("client");
 
-    // (a) throughput with large JSON batches.
-    let body = batch_body(args.batch, 1);
-    println!(
-        "(a) {} batches of {} tabular transitions ({} KB each) over {} writer session(s)",
-        args.batches,
-        args.batch,
-        body.len() / 1024,
-        args.writers
-    );
-    for w in 0..args.writers {
-        create(&client, &base, &format!("tput-{w}")).await;
+    // (a) throughput with large batches, JSON (and protobuf) in the same run.
+    for &rows in &args.sizes {
+        let body = batch_body(rows, 1);
+        let encoded = bytes::Bytes::from(batch_protobuf(rows, 1));
+        println!(
+            "(a) {} batches of {rows} tabular transitions (JSON {} KB, protobuf {} KB each) over {} writer session(s)",
+            args.batches,
+            body.len() / 1024,
+            encoded.len() / 1024,
+            args.writers
+        );
+        let json_rate = throughput(&client, &base, &args, rows, Body::Json(body), &format!("json-{rows}")).await;
+        if args.protobuf {
+            let pb_rate = throughput(
+                &client,
+                &base,
+                &args,
+                rows,
+                Body::Protobuf(encoded),
+                &format!("protobuf-{rows}"),
+            )
+            .await;
+            println!("    protobuf / JSON = {:.2}", pb_rate / json_rate);
+        }
     }
-    let started = Instant::now();
-    let mut tasks = Vec::new();
-    for w in 0..args.writers {
-        let (client, body) = (client.clone(), body.clone());
-        let url = format!("{base}/v1/sessions/tput-{w}/transitions");
-        let share = args.batches / args.writers + usize::from(w < args.batches % args.writers);
-        tasks.push(tokio::spawn(async move {
-            let mut sent = 0;
-            while sent < share && started.elapsed() < deadline {
-                post_batch(&client, &url, &body).await;
-                sent += 1;
-            }
-            sent
-        }));
+    if args.throughput_only {
+        return;
     }
-    let mut sent = 0;
-    for task in tasks {
-        sent += task.await.expect("writer");
-    }
-    let secs = started.elapsed().as_secs_f64();
-    let transitions = sent * args.batch;
-    println!(
-        "    {transitions} transitions in {secs:.2} s = {:.0} transitions/s ({:.2} ms per batch per writer)",
-        transitions as f64 / secs,
-        secs * 1e3 * args.writers as f64 / sent as f64
-    );
 
     // (b) GET /schedule latency over many live sessions under concurrent ingest.
     println!(

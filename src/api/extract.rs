@@ -4,7 +4,10 @@
 //! in `api/error.rs`, so every route classifies the same input the same way:
 //!
 //! - no `Content-Type`, or another than `application/json` (or `application/*+json`; NDJSON
-//!   where a route streams): 415 `unsupported_media_type`;
+//!   where a route streams; `application/x-protobuf` on the ingest routes): 415
+//!   `unsupported_media_type`;
+//! - protobuf that does not decode (a bad wire type, a truncated field): 400
+//!   `malformed_protobuf`;
 //! - not JSON (syntax, `NaN`, trailing characters): 400 `malformed_json`;
 //! - a number outside the f64 range (`1e400`): 422 `invalid_input`;
 //! - JSON of the wrong shape (a wrong type, an array where an object is expected, a duplicate
@@ -20,6 +23,7 @@ use axum::response::{IntoResponse, Response};
 use serde::de::DeserializeOwned;
 
 use crate::api::ApiError;
+use crate::wire::PROTOBUF;
 
 /// A JSON response (the request side is [`decode`], which is strict).
 pub struct Json<T>(pub T);
@@ -46,6 +50,15 @@ pub struct Query<T>(pub T);
 pub enum BodyKind {
     Json,
     Ndjson,
+    /// `application/x-protobuf`: a message of `proto/htsched.proto` (ingest routes only).
+    Protobuf,
+}
+
+/// Which body kinds beside JSON a route takes.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Accepts {
+    pub ndjson: bool,
+    pub protobuf: bool,
 }
 
 /// The media type of `headers`, lower-cased and without parameters (`""` when absent).
@@ -67,22 +80,28 @@ pub fn is_ndjson(headers: &HeaderMap) -> bool {
     )
 }
 
-/// Check the declared content type: JSON always, NDJSON where the route streams. A missing
-/// content type is refused like a wrong one, on every route.
-pub fn body_kind(headers: &HeaderMap, allow_ndjson: bool) -> Result<BodyKind, ApiError> {
+/// Check the declared content type: JSON always, NDJSON where the route streams, protobuf where
+/// the route decodes it. A missing content type is refused like a wrong one, on every route.
+pub fn body_kind(headers: &HeaderMap, accepts: Accepts) -> Result<BodyKind, ApiError> {
     let media = media_type(headers);
     let json = media == "application/json"
         || (media.starts_with("application/") && media.ends_with("+json"));
     if json {
         return Ok(BodyKind::Json);
     }
-    if allow_ndjson && is_ndjson(headers) {
+    if accepts.ndjson && is_ndjson(headers) {
         return Ok(BodyKind::Ndjson);
     }
-    let expected = if allow_ndjson {
-        "`application/json` or `application/x-ndjson`"
-    } else {
-        "`application/json`"
+    if accepts.protobuf && media == PROTOBUF {
+        return Ok(BodyKind::Protobuf);
+    }
+    let expected = match (accepts.ndjson, accepts.protobuf) {
+        (true, true) => {
+            "`application/json`, `application/x-ndjson` or `application/x-protobuf`"
+        }
+        (true, false) => "`application/json` or `application/x-ndjson`",
+        (false, true) => "`application/json` or `application/x-protobuf`",
+        (false, false) => "`application/json`",
     };
     let got = match headers
         .get(header::CONTENT_TYPE)
@@ -108,8 +127,63 @@ pub async fn read_body(request: Request) -> Result<Bytes, ApiError> {
 
 /// Check the content type (JSON only) and read the body.
 pub async fn json_body(request: Request) -> Result<Bytes, ApiError> {
-    body_kind(request.headers(), false)?;
+    body_kind(request.headers(), Accepts::default())?;
     read_body(request).await
+}
+
+/// Decode `bytes` as the protobuf message `T`: 400 `malformed_protobuf` naming what failed
+/// (prost says which message and field, and why: a bad wire type, a truncated varint…).
+pub fn decode_protobuf<T: prost::Message + Default>(bytes: &[u8]) -> Result<T, ApiError> {
+    T::decode(bytes).map_err(|error| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "malformed_protobuf",
+            format!("the body is not a valid protobuf message: {error}"),
+        )
+    })
+}
+
+/// Whether the client asked for a protobuf answer: `Accept` lists `application/x-protobuf` with
+/// a quality above 0 and at least that of any JSON type it lists (`application/json`,
+/// `application/*`, `*/*`). JSON otherwise, also when `Accept` names neither.
+pub fn wants_protobuf(headers: &HeaderMap) -> bool {
+    let mut protobuf: Option<f32> = None;
+    let mut json: Option<f32> = None;
+    for value in headers.get_all(header::ACCEPT) {
+        let Ok(value) = value.to_str() else { continue };
+        for item in value.split(',') {
+            let mut parts = item.split(';');
+            let media = parts.next().unwrap_or("").trim().to_ascii_lowercase();
+            let quality = parts
+                .filter_map(|p| p.trim().strip_prefix("q="))
+                .filter_map(|q| q.trim().parse::<f32>().ok())
+                .next()
+                .unwrap_or(1.0);
+            let slot = match media.as_str() {
+                PROTOBUF => &mut protobuf,
+                "application/json" | "application/*" | "*/*" => &mut json,
+                _ => continue,
+            };
+            *slot = Some(slot.map_or(quality, |q: f32| q.max(quality)));
+        }
+    }
+    match protobuf {
+        Some(p) if p > 0.0 => json.is_none_or(|j| p >= j),
+        _ => false,
+    }
+}
+
+/// A protobuf answer (`Content-Type: application/x-protobuf`).
+pub struct Protobuf<T>(pub T);
+
+impl<T: prost::Message> IntoResponse for Protobuf<T> {
+    fn into_response(self) -> Response {
+        (
+            [(header::CONTENT_TYPE, PROTOBUF)],
+            self.0.encode_to_vec(),
+        )
+            .into_response()
+    }
 }
 
 /// Decode `bytes` strictly as `T` (see the module header for the classification).

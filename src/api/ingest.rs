@@ -24,31 +24,32 @@ use serde_json::Value;
 use crate::api::auth::Sessions;
 use crate::api::error::error_response;
 use crate::api::extract::{
-    body_kind, decode, decode_off_runtime, json_body, read_body, run_blocking, BodyKind, Path,
-    BLOCKING_THRESHOLD_BYTES,
+    body_kind, decode, decode_off_runtime, decode_protobuf, read_body, run_blocking,
+    wants_protobuf, Accepts, BodyKind, Path, Protobuf, BLOCKING_THRESHOLD_BYTES,
 };
 use crate::api::{ApiError, Json};
 use crate::online::{
     IngestOutcome, QSnapshot, Schedule, SessionHandle, SnapshotOutcome, TransitionBatch,
 };
 use crate::state::AppState;
+use crate::wire::pb;
 
 /// Ingest transitions: a columnar JSON batch (validated whole) or an NDJSON stream (per line).
 #[utoipa::path(post, path = "/v1/sessions/{id}/transitions", tag = "sessions",
     params(("id" = String, Path, description = "session id")),
     request_body(
-        description = "`application/json`: one columnar batch `{t?, s, a, r, s_next}` (tabular) or `{t?, key?|state?, a, r, phi_next}` (vector). `application/x-ndjson`: one batch or one transition object per line.",
+        description = "`application/json`: one columnar batch `{t?, s, a, r, s_next}` (tabular) or `{t?, key?|state?, a, r, phi_next}` (vector). `application/x-ndjson`: one batch or one transition object per line. `application/x-protobuf`: one `TransitionBatch` of proto/htsched.proto (actions in `a_ids` or `a_vectors`).",
         content(
             (TransitionBatch = "application/json"),
             (String = "application/x-ndjson"),
         )),
     responses(
-        (status = 200, description = "`{accepted, step, ticks, updates, holds, snapshot?, schedule}` (NDJSON adds `lines`; `snapshot: {gap, kink, tick}` when the batch carried one)", body = IngestOutcome),
-        (status = 400, description = "malformed JSON (`field` is the path)"),
+        (status = 200, description = "`{accepted, step, ticks, updates, holds, snapshot?, schedule}` (NDJSON adds `lines`; `snapshot: {gap, kink, tick}` when the batch carried one); an `IngestResponse` in protobuf when `Accept` asks for `application/x-protobuf`", body = IngestOutcome),
+        (status = 400, description = "malformed JSON (`field` is the path) or protobuf"),
         (status = 404, description = "unknown session"),
         (status = 409, description = "a step below the session's step"),
         (status = 413, description = "body (JSON) or line (NDJSON) larger than `limits.max_body_bytes`"),
-        (status = 415, description = "neither `application/json` nor `application/x-ndjson`"),
+        (status = 415, description = "none of `application/json`, `application/x-ndjson`, `application/x-protobuf`"),
         (status = 422, description = "invalid batch: non-finite, ragged, wrong dimension, out-of-range id"),
     ))]
 pub async fn post_transitions(
@@ -58,31 +59,43 @@ pub async fn post_transitions(
     request: Request,
 ) -> Result<Response, ApiError> {
     let handle = sessions.get(&id)?;
-    match body_kind(request.headers(), true)? {
-        BodyKind::Json => {
-            let bytes = read_body(request).await?;
-            // The CPU work under the tenant's share of the cores (authentication on).
-            let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
-            let outcome = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
-                let handle = handle.clone();
-                run_blocking(move || {
-                    let batch: TransitionBatch = decode(&bytes)?;
-                    Ok(handle.ingest(batch)?)
-                })
-                .await?
-            } else {
-                let batch: TransitionBatch = decode(&bytes)?;
-                handle.ingest(batch)?
-            };
-            drop(permit);
-            record(&state, &sessions, &id, &outcome);
-            // Acknowledged only once durable (per `storage.fsync`, with a data directory).
-            handle.durable(outcome.lsn).await?;
-            Ok(Json(outcome).into_response())
+    let protobuf_answer = wants_protobuf(request.headers());
+    let kind = body_kind(request.headers(), INGEST_BODIES)?;
+    let decode_batch: fn(&[u8]) -> Result<TransitionBatch, ApiError> = match kind {
+        BodyKind::Json => |bytes: &[u8]| decode::<TransitionBatch>(bytes),
+        BodyKind::Protobuf => |bytes: &[u8]| {
+            let message: pb::TransitionBatch = decode_protobuf(bytes)?;
+            Ok(TransitionBatch::try_from(message)?)
+        },
+        BodyKind::Ndjson => {
+            return Ok(ingest_ndjson(state, sessions, handle, request.into_body()).await)
         }
-        BodyKind::Ndjson => Ok(ingest_ndjson(state, sessions, handle, request.into_body()).await),
-    }
+    };
+    let bytes = read_body(request).await?;
+    // The CPU work under the tenant's share of the cores (authentication on).
+    let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
+    let outcome = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
+        let handle = handle.clone();
+        run_blocking(move || Ok(handle.ingest(decode_batch(&bytes)?)?)).await?
+    } else {
+        handle.ingest(decode_batch(&bytes)?)?
+    };
+    drop(permit);
+    record(&state, &sessions, &id, &outcome);
+    // Acknowledged only once durable (per `storage.fsync`, with a data directory).
+    handle.durable(outcome.lsn).await?;
+    Ok(if protobuf_answer {
+        Protobuf(pb::IngestResponse::from(&outcome)).into_response()
+    } else {
+        Json(outcome).into_response()
+    })
 }
+
+/// The bodies the ingest routes take beside JSON (NDJSON only for transitions).
+const INGEST_BODIES: Accepts = Accepts {
+    ndjson: true,
+    protobuf: true,
+};
 
 fn record(state: &AppState, sessions: &Sessions, id: &str, outcome: &IngestOutcome) {
     let series = sessions.series(id);
@@ -359,13 +372,13 @@ pub fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
 /// Record a Q snapshot: `{t?, q: [[..]]}` (B×A) or `{t?, candidates: [[..]]}` (ragged).
 #[utoipa::path(post, path = "/v1/sessions/{id}/q-snapshots", tag = "sessions",
     params(("id" = String, Path, description = "session id")),
-    request_body(content = QSnapshot, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`, optional `weights` (one per state, ≥ 0)", content_type = "application/json"),
+    request_body(content = QSnapshot, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`, optional `weights` (one per state, ≥ 0); or a protobuf `QSnapshot` as `application/x-protobuf`", content_type = "application/json"),
     responses(
-        (status = 200, description = "`{gap, kink, tick, schedule}`: `tick` is where the gap counts", body = SnapshotOutcome),
-        (status = 400, description = "malformed JSON"),
+        (status = 200, description = "`{gap, kink, tick, schedule}`: `tick` is where the gap counts; a `SnapshotResponse` in protobuf when `Accept` asks for `application/x-protobuf`", body = SnapshotOutcome),
+        (status = 400, description = "malformed JSON or protobuf"),
         (status = 404, description = "unknown session"),
         (status = 409, description = "a step below the session's step"),
-        (status = 415, description = "not `application/json`"),
+        (status = 415, description = "neither `application/json` nor `application/x-protobuf`"),
         (status = 422, description = "invalid snapshot"),
     ))]
 pub async fn post_q_snapshot(
@@ -373,11 +386,30 @@ pub async fn post_q_snapshot(
     sessions: Sessions,
     Path(id): Path<String>,
     request: Request,
-) -> Result<Json<SnapshotOutcome>, ApiError> {
+) -> Result<Response, ApiError> {
     let handle = sessions.get(&id)?;
-    let bytes = json_body(request).await?;
+    let protobuf_answer = wants_protobuf(request.headers());
+    let kind = body_kind(
+        request.headers(),
+        Accepts {
+            ndjson: false,
+            protobuf: true,
+        },
+    )?;
+    let bytes = read_body(request).await?;
     let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
-    let snapshot: QSnapshot = decode_off_runtime(bytes).await?;
+    let snapshot: QSnapshot = match kind {
+        BodyKind::Protobuf => {
+            let decode = |bytes: &[u8]| decode_protobuf::<pb::QSnapshot>(bytes);
+            let message = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
+                run_blocking(move || decode(&bytes)).await?
+            } else {
+                decode(&bytes)?
+            };
+            QSnapshot::from(message)
+        }
+        _ => decode_off_runtime(bytes).await?,
+    };
     let outcome = handle.q_snapshot(snapshot)?;
     drop(permit);
     handle.durable(outcome.lsn).await?;
@@ -386,7 +418,11 @@ pub async fn post_q_snapshot(
     if sessions.get(&id).is_err() {
         state.metrics.remove_session(&series);
     }
-    Ok(Json(outcome))
+    Ok(if protobuf_answer {
+        Protobuf(pb::SnapshotResponse::from(&outcome)).into_response()
+    } else {
+        Json(outcome).into_response()
+    })
 }
 
 #[cfg(test)]

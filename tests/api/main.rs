@@ -11,6 +11,7 @@ mod http_layer;
 mod ingest;
 mod limits;
 mod proto;
+mod protobuf;
 mod proxies;
 mod sessions;
 mod streams;

@@ -101,10 +101,32 @@ fn parse_proto(text: &str) -> Schema {
     schema
 }
 
+/// The fields whose comment says `protobuf only` (they never appear in JSON), per message.
+fn protobuf_only(text: &str) -> BTreeMap<String, Vec<String>> {
+    let mut out: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let (mut message, mut marked) = (String::new(), false);
+    for line in text.lines().map(str::trim) {
+        if let Some(rest) = line.strip_prefix("message ") {
+            message = rest.trim_end_matches('{').trim().to_owned();
+        } else if line.starts_with("//") {
+            marked |= line.contains("protobuf only");
+        } else if marked && line.contains('=') {
+            let declaration = line.split('=').next().unwrap_or("");
+            let name = declaration.split_whitespace().last().expect("a field name");
+            out.entry(message.clone()).or_default().push(name.to_owned());
+            marked = false;
+        }
+    }
+    out
+}
+
+fn proto_text() -> String {
+    std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/htsched.proto"))
+        .expect("proto/htsched.proto")
+}
+
 fn schema() -> Schema {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/htsched.proto"))
-        .expect("proto/htsched.proto");
-    parse_proto(&text)
+    parse_proto(&proto_text())
 }
 
 /// Messages whose JSON form is not an object (bare arrays, free-form values).
@@ -198,6 +220,42 @@ fn a_proto_field_missing_from_the_json_is_caught() {
     check(&schema, "A", &json!({"x": 1.0}), false, "A");
 }
 
+/// The keys of a prost message as serialised (every field, set or not).
+fn keys<T: serde::Serialize>(value: &T) -> Vec<String> {
+    let value = serde_json::to_value(value).expect("serialises");
+    value.as_object().expect("an object").keys().cloned().collect()
+}
+
+#[test]
+fn the_compiled_protobuf_messages_have_exactly_the_fields_of_the_proto_file() {
+    use htsched::wire::pb;
+    let schema = schema();
+    let compiled = [
+        ("TransitionBatch", keys(&pb::TransitionBatch::default())),
+        ("QSnapshot", keys(&pb::QSnapshot::default())),
+        ("Row", keys(&pb::Row::default())),
+        ("IngestResponse", keys(&pb::IngestResponse::default())),
+        ("SnapshotResponse", keys(&pb::SnapshotResponse::default())),
+        ("Schedule", keys(&pb::Schedule::default())),
+        ("Proxies", keys(&pb::Proxies::default())),
+        ("DriftSignal", keys(&pb::DriftSignal::default())),
+        ("HistoryEntry", keys(&pb::HistoryEntry::default())),
+        ("ErrorDetail", keys(&pb::ErrorDetail::default())),
+    ];
+    for (message, mut fields) in compiled {
+        fields.sort();
+        let declared: Vec<String> = schema[message].keys().cloned().collect();
+        assert_eq!(fields, declared, "{message}");
+    }
+}
+
+#[test]
+fn the_protobuf_only_markers_are_read() {
+    let marked = protobuf_only(&proto_text());
+    assert_eq!(marked["TransitionBatch"], ["a_ids", "a_vectors"]);
+    assert_eq!(marked.len(), 1, "{marked:?}");
+}
+
 #[tokio::test]
 async fn every_session_response_matches_its_proto_message() {
     let schema = schema();
@@ -209,6 +267,19 @@ async fn every_session_response_matches_its_proto_message() {
 
     let batch = batch_json(&cycle_stream(4, 450, |t| t as f64 * 1e-3));
     check(&schema, "TransitionBatch", &batch, false, "batch");
+    // The protobuf-only fields are fields of the message, never JSON keys: the JSON API refuses
+    // each as an unknown field.
+    for (message, fields) in protobuf_only(&proto_text()) {
+        assert_eq!(message, "TransitionBatch");
+        for field in fields {
+            assert!(schema[&message].contains_key(&field));
+            let mut body = batch_json(&cycle_stream(4, 4, |_| 0.0));
+            body[&field] = json!([0]);
+            let (status, error) = app.post_json("/v1/sessions/p-1/transitions", &body).await;
+            assert_eq!(status, 422, "{field}: {error}");
+            assert_eq!(error["error"]["code"], "invalid_json", "{field}: {error}");
+        }
+    }
     let (status, ingest) = app.post_json("/v1/sessions/p-1/transitions", &batch).await;
     assert_eq!(status, 200, "{ingest}");
     check(&schema, "IngestResponse", &ingest, false, "ingest");

@@ -32,7 +32,7 @@ from typing import (
 
 import numpy as np
 
-from . import _encode
+from . import _encode, _protobuf
 from ._http import Transport
 from .errors import ConnectionFailed, HtschedError, InvalidInput, NotFound, ServerError, Unprocessable
 
@@ -141,6 +141,12 @@ class Client:
         headers: extra headers for every request (an auth header for a proxy, say).
         max_idle: idle keep-alive connections kept in the pool.
         keepalive_expiry: seconds after which an idle connection is not reused.
+        wire: how transition batches and Q snapshots are encoded (default: ``$HTSCHED_WIRE``,
+            else ``"auto"``): ``"auto"`` protobuf (``application/x-protobuf``) when the ``protobuf`` package is importable,
+            else JSON; ``"json"``; or ``"protobuf"`` (raises ``ImportError`` without the
+            package). Answers are JSON either way. A batch protobuf cannot carry as the JSON
+            would (an empty column, a column of mixed values) is sent as JSON, so the server's
+            answer, and its error, is the same.
     """
 
     def __init__(
@@ -153,7 +159,19 @@ class Client:
         headers: Optional[Mapping[str, str]] = None,
         max_idle: int = 4,
         keepalive_expiry: float = 10.0,
+        wire: Optional[str] = None,
     ) -> None:
+        if wire is None:
+            wire = os.environ.get("HTSCHED_WIRE", "auto")
+        if wire not in ("auto", "json", "protobuf"):
+            raise ValueError(f'wire must be "auto", "json" or "protobuf", not {wire!r}')
+        if wire == "protobuf" and not _protobuf.available():
+            raise ImportError(
+                'wire="protobuf" needs the `protobuf` package (pip install "htsched[protobuf]")'
+            )
+        self.wire = "protobuf" if wire == "protobuf" or (
+            wire == "auto" and _protobuf.available()
+        ) else "json"
         if base_url is None:
             base_url = os.environ.get("HTSCHED_URL", DEFAULT_URL)
         self._transport = Transport(
@@ -225,6 +243,20 @@ class Client:
             **kw,
         )
         return response.json()
+
+    def _post_ingest(self, path: str, body: Dict[str, Any], encode: Any) -> Any:
+        """POST an ingest body as protobuf when :attr:`wire` says so and it can be, else JSON."""
+        if self.wire == "protobuf":
+            try:
+                data = encode(body)
+            except (KeyError, TypeError, ValueError, OverflowError):
+                data = None
+            if data is not None:
+                response = self._transport.request(
+                    "POST", path, body=data, content_type=_protobuf.CONTENT_TYPE
+                )
+                return response.json()
+        return self._post_json(path, body)
 
     # -- operations -----------------------------------------------------------------------
 
@@ -767,7 +799,9 @@ class Session:
             encoded = self._snapshot_field(snapshot, on_invalid)
             if encoded is not None:
                 body["snapshot"] = encoded
-        return self.client._post_json(f"{self._base}/transitions", body)
+        return self.client._post_ingest(
+            f"{self._base}/transitions", body, _protobuf.encode_batch
+        )
 
     def _snapshot_field(
         self, snapshot: Mapping[str, Any], on_invalid: str
@@ -841,7 +875,9 @@ class Session:
         if t is not None:
             body["t"] = int(t)
         body.update(encoded)
-        return self.client._post_json(f"{self._base}/q-snapshots", body)
+        return self.client._post_ingest(
+            f"{self._base}/q-snapshots", body, _protobuf.encode_snapshot
+        )
 
     def stream_transitions(
         self,

@@ -226,7 +226,9 @@ class DropServer:
 
 
 @pytest.fixture()
-def fake_server() -> Iterator[Callable[..., FakeServer]]:
+def fake_server(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[..., FakeServer]]:
+    # The fakes read and check JSON bodies: their clients send JSON even where protobuf could go.
+    monkeypatch.setenv("HTSCHED_WIRE", "json")
     made: List[FakeServer] = []
 
     def make(script: List[Tuple[int, Dict[str, str], Any]]) -> FakeServer:
@@ -240,7 +242,8 @@ def fake_server() -> Iterator[Callable[..., FakeServer]]:
 
 
 @pytest.fixture()
-def drop_server() -> Iterator[DropServer]:
+def drop_server(monkeypatch: pytest.MonkeyPatch) -> Iterator[DropServer]:
+    monkeypatch.setenv("HTSCHED_WIRE", "json")
     srv = DropServer()
     yield srv
     srv.close()
