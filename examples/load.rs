@@ -303,7 +303,15 @@ async fn main() {
             encoded.len() / 1024,
             args.writers
         );
-        let json_rate = throughput(&client, &base, &args, rows, Body::Json(body), &format!("json-{rows}")).await;
+        let json_rate = throughput(
+            &client,
+            &base,
+            &args,
+            rows,
+            Body::Json(body),
+            &format!("json-{rows}"),
+        )
+        .await;
         if args.protobuf {
             let pb_rate = throughput(
                 &client,

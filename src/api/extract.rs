@@ -96,9 +96,7 @@ pub fn body_kind(headers: &HeaderMap, accepts: Accepts) -> Result<BodyKind, ApiE
         return Ok(BodyKind::Protobuf);
     }
     let expected = match (accepts.ndjson, accepts.protobuf) {
-        (true, true) => {
-            "`application/json`, `application/x-ndjson` or `application/x-protobuf`"
-        }
+        (true, true) => "`application/json`, `application/x-ndjson` or `application/x-protobuf`",
         (true, false) => "`application/json` or `application/x-ndjson`",
         (false, true) => "`application/json` or `application/x-protobuf`",
         (false, false) => "`application/json`",
@@ -178,11 +176,7 @@ pub struct Protobuf<T>(pub T);
 
 impl<T: prost::Message> IntoResponse for Protobuf<T> {
     fn into_response(self) -> Response {
-        (
-            [(header::CONTENT_TYPE, PROTOBUF)],
-            self.0.encode_to_vec(),
-        )
-            .into_response()
+        ([(header::CONTENT_TYPE, PROTOBUF)], self.0.encode_to_vec()).into_response()
     }
 }
 

@@ -10,8 +10,8 @@
 //! its CBOR records; see the module of each.)
 
 use crate::online::{
-    ActionColumn, HistoryEntry, IngestOutcome, OnlineError, QSnapshot, Schedule,
-    SnapshotOutcome, TransitionBatch,
+    ActionColumn, HistoryEntry, IngestOutcome, OnlineError, QSnapshot, Schedule, SnapshotOutcome,
+    TransitionBatch,
 };
 
 /// The prost messages compiled from `proto/htsched.proto` by `build.rs`.

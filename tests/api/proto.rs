@@ -113,7 +113,9 @@ fn protobuf_only(text: &str) -> BTreeMap<String, Vec<String>> {
         } else if marked && line.contains('=') {
             let declaration = line.split('=').next().unwrap_or("");
             let name = declaration.split_whitespace().last().expect("a field name");
-            out.entry(message.clone()).or_default().push(name.to_owned());
+            out.entry(message.clone())
+                .or_default()
+                .push(name.to_owned());
             marked = false;
         }
     }
@@ -223,7 +225,12 @@ fn a_proto_field_missing_from_the_json_is_caught() {
 /// The keys of a prost message as serialised (every field, set or not).
 fn keys<T: serde::Serialize>(value: &T) -> Vec<String> {
     let value = serde_json::to_value(value).expect("serialises");
-    value.as_object().expect("an object").keys().cloned().collect()
+    value
+        .as_object()
+        .expect("an object")
+        .keys()
+        .cloned()
+        .collect()
 }
 
 #[test]

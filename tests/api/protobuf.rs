@@ -148,7 +148,10 @@ async fn a_stream_sent_as_protobuf_and_as_json_gives_a_bit_identical_history() {
             )
             .await;
             assert_eq!(status, 200, "{}", String::from_utf8_lossy(&bytes));
-            assert!(content_type.starts_with("application/json"), "{content_type}");
+            assert!(
+                content_type.starts_with("application/json"),
+                "{content_type}"
+            );
             assert_eq!(json_of(&bytes), json_snap);
         }
     }
@@ -225,11 +228,20 @@ async fn malformed_protobuf_is_a_400_that_names_the_problem() {
         (truncated, "buffer underflow"),
         (wrong_wire_type, "TransitionBatch.s"),
     ] {
-        let (status, content_type, bytes) =
-            post(&app, "/v1/sessions/m/transitions", PROTOBUF, Some(PROTOBUF), body).await;
+        let (status, content_type, bytes) = post(
+            &app,
+            "/v1/sessions/m/transitions",
+            PROTOBUF,
+            Some(PROTOBUF),
+            body,
+        )
+        .await;
         assert_eq!(status, 400);
         // Errors stay JSON, whatever `Accept` asked for.
-        assert!(content_type.starts_with("application/json"), "{content_type}");
+        assert!(
+            content_type.starts_with("application/json"),
+            "{content_type}"
+        );
         let error = json_of(&bytes);
         assert_eq!(error["error"]["code"], "malformed_protobuf", "{error}");
         let message = error["error"]["message"].as_str().unwrap();
@@ -252,8 +264,10 @@ async fn malformed_protobuf_is_a_400_that_names_the_problem() {
 #[tokio::test]
 async fn invalid_batches_get_the_same_error_body_as_json() {
     let app = spawn_app().await;
-    app.create(json!({"id": "e", "config": {"features": {"tabular": {"n_states": 4, "n_actions": 2}}}}))
-        .await;
+    app.create(
+        json!({"id": "e", "config": {"features": {"tabular": {"n_states": 4, "n_actions": 2}}}}),
+    )
+    .await;
     let good = cycle_stream(4, 4, |_| 0.5);
     let mut short_s = batch_pb(&good);
     short_s.s.pop();
@@ -277,7 +291,9 @@ async fn invalid_batches_get_the_same_error_body_as_json() {
         (bad_action, json_bad_action, 422),
         (backwards, json_backwards, 422),
     ] {
-        let (json_status, json_error) = app.post_json("/v1/sessions/e/transitions", &json_body).await;
+        let (json_status, json_error) = app
+            .post_json("/v1/sessions/e/transitions", &json_body)
+            .await;
         assert_eq!(json_status, status, "{json_error}");
         let (pb_status, _, bytes) = post(
             &app,
@@ -301,7 +317,10 @@ async fn invalid_batches_get_the_same_error_body_as_json() {
     assert_eq!(status, 422);
     let error = json_of(&bytes);
     assert_eq!(error["error"]["field"], "r[1]", "{error}");
-    assert!(error["error"]["message"].as_str().unwrap().contains("infinite"));
+    assert!(error["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("infinite"));
     let (status, json_error) = app.post_json("/v1/sessions/e/transitions", &json_nan).await;
     assert_eq!(status, 422);
     assert_eq!(json_error["error"]["field"], "r[1]");
@@ -340,7 +359,10 @@ async fn invalid_batches_get_the_same_error_body_as_json() {
     )
     .await;
     let (json_status, json_error) = app
-        .post_json("/v1/sessions/e/q-snapshots", &json!({"q": [[1.0, 0.0], [1.0]]}))
+        .post_json(
+            "/v1/sessions/e/q-snapshots",
+            &json!({"q": [[1.0, 0.0], [1.0]]}),
+        )
         .await;
     assert_eq!(status, json_status);
     assert_eq!(status, 422);
@@ -360,7 +382,10 @@ async fn accept_chooses_the_answer_and_other_routes_refuse_protobuf() {
         (Some("*/*"), false),
         (Some(PROTOBUF), true),
         (Some("application/json;q=0.5, application/x-protobuf"), true),
-        (Some("application/x-protobuf;q=0.2, application/json"), false),
+        (
+            Some("application/x-protobuf;q=0.2, application/json"),
+            false,
+        ),
         (Some("application/x-protobuf;q=0"), false),
         (Some("text/html, application/x-protobuf;q=0.9"), true),
     ] {
@@ -396,8 +421,14 @@ async fn accept_chooses_the_answer_and_other_routes_refuse_protobuf() {
     assert_eq!(status, 415);
     let error = json_of(&bytes);
     assert_eq!(error["error"]["code"], "unsupported_media_type");
-    let (status, _, bytes) =
-        post(&app, "/v1/sessions/n/transitions", "text/plain", None, vec![]).await;
+    let (status, _, bytes) = post(
+        &app,
+        "/v1/sessions/n/transitions",
+        "text/plain",
+        None,
+        vec![],
+    )
+    .await;
     assert_eq!(status, 415);
     let error = json_of(&bytes);
     assert_eq!(error["error"]["field"], "content-type");
