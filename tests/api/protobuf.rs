@@ -330,7 +330,8 @@ async fn invalid_batches_get_the_same_error_body_as_json() {
     json_only.a_ids.clear();
     json_only.a = vec![pb::Any {}; 4];
     let mut both = batch_pb(&good);
-    both.a_vectors = rows(&vec![vec![0.0]; 4]);
+    let zeros: Vec<Vec<f64>> = (0..4).map(|_| vec![0.0]).collect();
+    both.a_vectors = rows(&zeros);
     for (message, field) in [(json_only, "a"), (both, "a_vectors")] {
         let (status, _, bytes) = post(
             &app,
