@@ -110,6 +110,9 @@ fn protobuf_only(text: &str) -> BTreeMap<String, Vec<String>> {
             message = rest.trim_end_matches('{').trim().to_owned();
         } else if line.starts_with("//") {
             marked |= line.contains("protobuf only");
+        } else if line.starts_with('}') || message.is_empty() {
+            // outside a message (the file's header comment mentions the marker too)
+            marked = false;
         } else if marked && line.contains('=') {
             let declaration = line.split('=').next().unwrap_or("");
             let name = declaration.split_whitespace().last().expect("a field name");
