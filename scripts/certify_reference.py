@@ -19,7 +19,10 @@ i = 0..grid−1, then the last knot (`grid` is `options.grid` of the input, defa
 under `linear` interpolation the point masses of M'' at interior knots are not included (the
 engine adds them to Curv separately, SPEC §2.1). `--taus` evaluates at given τ instead.
 
-Usage: certify_reference.py PATH.json [--grid N] [--taus 0.1,0.2] [--out FILE] [--threads N]
+A binary path (docs/certificates.md, "Binary paths"; recognised by its magic) is read too, with
+numpy alone.
+
+Usage: certify_reference.py PATH.json|PATH.htspath [--grid N] [--taus 0.1,0.2] [--out FILE] [--threads N]
        [--policy]
 Timing goes to stderr; JSON to stdout (or --out).
 """
@@ -52,6 +55,15 @@ class Path:
         self.taus = np.array([k["tau"] for k in knots], dtype=float)
         self.r = [np.asarray(k["rewards"], dtype=float) for k in knots]
         first = knots[0]["transitions"]
+        if isinstance(first, dict):  # a binary path's CSR arrays (see load_binary)
+            self.sparse = True
+            shape = (self.S * self.A, self.S)
+            self.P = [
+                sp.csr_matrix((k["transitions"]["data"], k["transitions"]["indices"], k["transitions"]["indptr"]), shape=shape)
+                for k in knots
+            ]
+            self.grid = int((doc.get("options") or {}).get("grid") or 8)
+            return
         # Dense S×A×S, or per (s,a) rows of [s', p] pairs.
         self.sparse = len(first) > 0 and len(first[0]) > 0 and len(first[0][0]) > 0 and isinstance(
             first[0][0][0], list
@@ -158,6 +170,30 @@ def solve_point(path, tau, with_policy=False):
     return out
 
 
+def load_binary(raw):
+    """A binary path (docs/certificates.md, "Binary paths"): magic, u32 version, u32 0, u64
+    header length, JSON header naming each knot's arrays, then the arrays at their offsets.
+    Read with numpy alone (no htsched code), arrays as views of `raw`."""
+    import struct
+
+    assert raw[:8] == b"HTSPATH\x00", "not a binary path"
+    version, _, length = struct.unpack("<IIQ", raw[8:24])
+    assert version == 1, f"version {version}"
+    doc = json.loads(raw[24 : 24 + length])
+    table = {a["name"]: a for a in doc.pop("arrays")}
+
+    def array(name):
+        a = table[name]
+        n = int(np.prod(a["shape"], dtype=np.int64))
+        return np.frombuffer(raw, dtype=a["dtype"], count=n, offset=a["offset"]).reshape(a["shape"])
+
+    for knot in doc["path"]["knots"]:
+        knot["rewards"] = array(knot["rewards"])
+        t = knot["transitions"]
+        knot["transitions"] = array(t) if isinstance(t, str) else {k: array(v) for k, v in t.items()}
+    return doc
+
+
 def blas_info():
     try:
         from threadpoolctl import threadpool_info
@@ -181,8 +217,9 @@ def main():
     args = ap.parse_args()
 
     t0 = time.perf_counter()
-    with open(args.path) as f:
-        doc = json.load(f)
+    with open(args.path, "rb") as f:
+        raw = f.read()
+    doc = load_binary(raw) if raw[:8] == b"HTSPATH\x00" else json.loads(raw)
     path = Path(doc)
     t_load = time.perf_counter() - t0
 

@@ -6,10 +6,13 @@
 #   sparse   S=20,000, 10 non-zeros per row (ring-structured), 5 knots;
 #   kinky    S=20,000, 8 non-zeros per row, 11 knots: 30 kinks, so ~3,600 solves (bisection and
 #            Φ windows) where the reference does 81.
+#   dense-bin, sparse-bin: the dense and sparse paths again as binary paths (.htspath: a JSON
+#            header and raw float64 arrays, docs/certificates.md), for htsched and the reference.
 # Usage: scripts/compare_certify.sh [WORKDIR]   (needs `pip install -r scripts/requirements.txt`)
 #
-# For each path: htsched's wall time end to end (reading and parsing the JSON included) and the
-# engine's own meta.wall_ms; the reference's JSON load and its per-point compute. Three ratios:
+# For each path: htsched's wall time end to end (reading and parsing the input included), the
+# time the CLI reports for reading, parsing and validating it, and the engine's own meta.wall_ms;
+# the reference's load and its per-point compute. Three ratios:
 # reference total / htsched total, reference compute / engine, and the most conservative,
 # reference compute / htsched total.
 #
@@ -30,22 +33,31 @@ make_path="$CARGO_TARGET_DIR/release/examples/make_path"
 "$make_path" dense 1 1000 4 11 1 > "$work/dense-r1.json"
 "$make_path" sparse 1 20000 10 5 > "$work/sparse.json"
 "$make_path" sparse 1 20000 8 11 > "$work/kinky.json"
+"$make_path" dense 1 1000 4 11 --binary > "$work/dense-bin.htspath"
+"$make_path" sparse 1 20000 10 5 --binary > "$work/sparse-bin.htspath"
+ls -l "$work"/dense.json "$work"/dense-bin.htspath "$work"/sparse.json "$work"/sparse-bin.htspath
 
 now() { python3 -c 'import time; print(time.perf_counter())'; }
 
+input() { # case → its file (.json, or .htspath for the binary cases)
+  if [ -e "$work/$1.htspath" ]; then echo "$work/$1.htspath"; else echo "$work/$1.json"; fi
+}
+
 reference() {
   env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE \
-    python3 scripts/certify_reference.py "$work/$1.json" --out "$work/$1.ref.json"
+    python3 scripts/certify_reference.py "$(input "$1")" --out "$work/$1.ref.json"
 }
 
 compare() { # case, reference case
   local t0 t1
   t0=$(now)
-  "$bin" certify "$work/$1.json" --out "$work/$1.cert.json"
+  "$bin" certify "$(input "$1")" --out "$work/$1.cert.json" 2> "$work/$1.stderr"
   t1=$(now)
-  python3 - "$1" "$work/$1.cert.json" "$work/$2.ref.json" "$t0" "$t1" <<'PY'
+  read_line=$(grep -m1 'read, parsed and validated' "$work/$1.stderr" || true)
+  python3 - "$1" "$work/$1.cert.json" "$work/$2.ref.json" "$t0" "$t1" "$read_line" <<'PY'
 import json, sys
 case, cert, ref, t0, t1 = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4]), float(sys.argv[5])
+print(f"{case}: {sys.argv[6]}")
 c, r = json.load(open(cert)), json.load(open(ref))
 total, engine = t1 - t0, c["meta"]["wall_ms"] / 1e3
 load, compute = r["load_seconds"], r["compute_seconds"]
@@ -66,4 +78,20 @@ reference sparse
 compare sparse sparse
 reference kinky
 compare kinky kinky
+reference dense-bin
+compare dense-bin dense-bin
+reference sparse-bin
+compare sparse-bin sparse-bin
+# the binary and JSON inputs must give the same certificate (timings aside)
+python3 - "$work" <<'PY'
+import json, sys
+w = sys.argv[1]
+def untimed(name):
+    c = json.load(open(f"{w}/{name}.cert.json"))
+    for k in ("wall_ms", "phases_ms"):
+        c["meta"].pop(k, None)
+    return c
+for a, b in (("dense", "dense-bin"), ("sparse", "sparse-bin")):
+    print(f"{a} vs {b}: certificates {'identical' if untimed(a) == untimed(b) else 'DIFFER'}")
+PY
 echo "files in $work"

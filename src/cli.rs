@@ -24,7 +24,7 @@ pub struct Cli {
 pub enum Command {
     /// Run the HTTP service (the default with no subcommand).
     Serve(ServeArgs),
-    /// Certify a path of tabular MDPs given as JSON (SPEC §2.1).
+    /// Certify a path of tabular MDPs given as JSON (SPEC §2.1) or as a binary path.
     Certify(CertifyArgs),
     /// Print an example path as JSON.
     Example {
@@ -47,8 +47,13 @@ pub struct ServeArgs {
 }
 
 #[derive(Debug, Args)]
+#[command(after_help = "\
+Input formats: a file that starts with the magic `HTSPATH\\0`, or whose name ends in `.htspath`, \
+is read as a binary path (a JSON header and raw little-endian float64 arrays; see \
+docs/certificates.md, \"Binary paths\"); anything else as the path JSON of SPEC §2.1. Both \
+give the same certificate. Standard input (`-`) is told apart by the magic alone.")]
 pub struct CertifyArgs {
-    /// The path JSON (`-` for standard input).
+    /// The path: JSON, or a binary path (`.htspath`); `-` for standard input.
     pub path: PathBuf,
     /// Write the certificate JSON here (default: standard output).
     #[arg(long)]
@@ -105,16 +110,29 @@ pub fn certify_command(args: &CertifyArgs) -> CommandResult {
         std::fs::read(&args.path)
             .map_err(|e| format!("cannot read {}: {e}", args.path.display()))?
     };
-    let input = crate::certify::PathInput::from_json(&bytes).map_err(|e| match &e.field {
-        Some(field) => format!("{}: {} (field `{field}`)", args.path.display(), e.message),
-        None => format!("{}: {}", args.path.display(), e.message),
-    })?;
+    let binary = crate::certify::binary::is_binary(&bytes)
+        || args
+            .path
+            .extension()
+            .is_some_and(|e| e == crate::certify::binary::EXTENSION);
+    let located = |message: &str, field: Option<&str>| match field {
+        Some(field) => format!("{}: {message} (field `{field}`)", args.path.display()),
+        None => format!("{}: {message}", args.path.display()),
+    };
+    let input = if binary {
+        crate::certify::binary::from_binary(&bytes)
+            .map_err(|e| located(&e.to_string(), e.field()))?
+    } else {
+        crate::certify::PathInput::from_json(&bytes)
+            .map_err(|e| located(&e.message, e.field.as_deref()))?
+    };
     crate::certify::assess(&input).map_err(|e| format!("{}: {e}", args.path.display()))?;
     // the text of a dense path is ~3× its numbers: do not hold it while the engine runs
     let size_mb = bytes.len() as f64 / 1e6;
     drop(bytes);
     eprintln!(
-        "read, parsed and validated {size_mb:.1} MB in {:.2} s",
+        "read, parsed and validated {size_mb:.1} MB ({}) in {:.2} s",
+        if binary { "binary" } else { "JSON" },
         clock.elapsed().as_secs_f64()
     );
     let bar = std::io::stderr().is_terminal().then(|| {

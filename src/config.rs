@@ -134,6 +134,10 @@ pub struct CertifyConfig {
     pub max_work: u64,
     /// Predicted peak memory of one job in bytes (422 past it).
     pub max_job_bytes: u64,
+    /// Largest binary path body (`application/vnd.htsched.path`) on `POST /v1/certificates`
+    /// (413 past it); JSON bodies keep `limits.max_body_bytes`. The body is held while it is
+    /// decoded, so plan on about twice this per concurrent upload.
+    pub max_binary_body_bytes: usize,
 }
 
 impl Default for CertifyConfig {
@@ -146,6 +150,7 @@ impl Default for CertifyConfig {
             max_solves: 1_000_000,
             max_work: 200_000_000,
             max_job_bytes: 2 << 30,
+            max_binary_body_bytes: 512 << 20,
         }
     }
 }
@@ -318,6 +323,10 @@ impl Config {
             ("certify.max_solves", c.max_solves),
             ("certify.max_work", c.max_work),
             ("certify.max_job_bytes", c.max_job_bytes),
+            (
+                "certify.max_binary_body_bytes",
+                c.max_binary_body_bytes as u64,
+            ),
         ] {
             if value == 0 {
                 return Err(invalid(

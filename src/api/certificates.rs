@@ -25,7 +25,7 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::{router::OpenApiRouter, routes};
 
 use crate::api::auth::Tenant;
-use crate::api::extract::{json_body, Path, Query};
+use crate::api::extract::{binary_body, is_binary_path, json_body, Path, Query};
 use crate::api::{ApiError, Json};
 use crate::certify::jobs::{
     JobError, JobFailure, JobObserver, JobOutcome, JobQueue, JobSnapshot, JobStatus,
@@ -212,6 +212,14 @@ pub fn parse_and_assess(bytes: &[u8]) -> Result<(PathInput, engine::Estimate), A
     Ok((input, estimate))
 }
 
+/// [`parse_and_assess`] for a binary path ([`engine::binary`]): the container is checked, then
+/// the same engine validation and estimate as for JSON.
+pub fn parse_binary_and_assess(bytes: &[u8]) -> Result<(PathInput, engine::Estimate), ApiError> {
+    let input = engine::binary::from_binary(bytes)?;
+    let estimate = engine::assess(&input)?;
+    Ok((input, estimate))
+}
+
 fn accepted(job: &JobSnapshot, note: Option<String>) -> Response {
     let location = location(&job.id);
     let mut response = (
@@ -230,23 +238,39 @@ fn accepted(job: &JobSnapshot, note: Option<String>) -> Response {
     response
 }
 
+/// A binary path in the OpenAPI document: bytes, not an array of integers.
+#[derive(ToSchema)]
+#[schema(value_type = String, format = Binary)]
+#[allow(dead_code)]
+pub struct BinaryPath(Vec<u8>);
+
 /// Queue a certificate for a path of tabular MDPs.
 ///
 /// The body is validated before anything is queued. With `wait=true` and a small path (estimated
 /// cost ≤ 2e10, about 2 s; see the docs) the answer is 200 with the certificate once it is done.
+/// The path comes as JSON or, for large kernels, as a binary path
+/// (`application/vnd.htsched.path`, or `application/octet-stream`: a JSON header and raw
+/// little-endian arrays, docs/certificates.md "Binary paths"), under its own body limit
+/// `certify.max_binary_body_bytes`; both give the same certificate.
 #[utoipa::path(
     post,
     path = "/v1/certificates",
     tag = "certificates",
     params(SubmitQuery),
-    request_body(content = Object, content_type = "application/json",
-        description = "A path of tabular MDPs (SPEC §2.1): `{gamma, n_states, n_actions, metric?, path, options?}`"),
+    request_body(
+        description = "A path of tabular MDPs (SPEC §2.1): `{gamma, n_states, n_actions, metric?, path, options?}` as JSON, or the same path as a binary path: magic `HTSPATH\\0`, u32 version 1, u32 0, u64 header length, the JSON header (the path with array names for each knot's `rewards` and `transitions`, plus `arrays: [{name, dtype, shape, offset}]`), then the 8-byte-aligned little-endian arrays",
+        content(
+            (Object = "application/json"),
+            (BinaryPath = "application/vnd.htsched.path"),
+            (BinaryPath = "application/octet-stream"),
+        )
+    ),
     responses(
         (status = 202, description = "Queued; poll the Location", body = Accepted),
         (status = 200, description = "`wait=true` on a small path: the certificate", body = Object),
-        (status = 400, description = "Malformed JSON or a bad query"),
-        (status = 413, description = "Body above the server's limit"),
-        (status = 415, description = "Not JSON"),
+        (status = 400, description = "Malformed JSON, a malformed binary path (`malformed_binary`: bad magic or version, truncated, an array outside the file, misaligned, overlapping or unused), or a bad query"),
+        (status = 413, description = "Body above the server's limit: `limits.max_body_bytes` for JSON, `certify.max_binary_body_bytes` for a binary path"),
+        (status = 415, description = "Neither JSON nor a binary path"),
         (status = 422, description = "Invalid path (`invalid_input`: the message names τ, state, action and field), or a job over the server's limits (`over_limit`: `field` names the option to lower, the message the `certify.max_solves`, `certify.max_work` or `certify.max_job_bytes` limit)"),
         (status = 429, description = "The certificate pool is full; retry later"),
         (status = 503, description = "The server is shutting down"),
@@ -258,10 +282,27 @@ pub async fn submit_certificate(
     Query(query): Query<SubmitQuery>,
     request: Request,
 ) -> Result<Response, ApiError> {
-    let body = json_body(request).await?;
-    let (input, estimate) = tokio::task::spawn_blocking(move || parse_and_assess(&body))
-        .await
-        .map_err(blocking_failed)??;
+    let parsed = if is_binary_path(request.headers()) {
+        let body = binary_body(request, state.config.certify.max_binary_body_bytes).await?;
+        tokio::task::spawn_blocking(move || parse_binary_and_assess(&body)).await
+    } else {
+        let body = json_body(request).await.map_err(|e| {
+            if e.code == "unsupported_media_type" {
+                ApiError {
+                    message: format!(
+                        "{}; a binary path is `{}` or `application/octet-stream`",
+                        e.message,
+                        engine::binary::MEDIA_TYPE
+                    ),
+                    ..e
+                }
+            } else {
+                e
+            }
+        })?;
+        tokio::task::spawn_blocking(move || parse_and_assess(&body)).await
+    };
+    let (input, estimate) = parsed.map_err(blocking_failed)??;
     let queue = pool(&state);
     queue.limits().check(&estimate)?;
     let cost = estimate.cost;

@@ -5,6 +5,7 @@ use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
+use crate::certify::binary::BinaryError;
 use crate::certify::CertifyError;
 use crate::json::{JsonError, JsonErrorKind};
 use crate::online::OnlineError;
@@ -135,6 +136,26 @@ impl From<CertifyError> for ApiError {
             }
             CertifyError::Numerical { .. } => ApiError::internal(message),
             CertifyError::Cancelled => ApiError::new(StatusCode::CONFLICT, "cancelled", message),
+        }
+    }
+}
+
+impl From<BinaryError> for ApiError {
+    /// A refused binary path: its container is a 400, its header is classified as any JSON, and
+    /// arrays that do not fit the path are a 422 `invalid_input` like the JSON's values.
+    fn from(error: BinaryError) -> Self {
+        match error {
+            BinaryError::Malformed { message, field } => ApiError {
+                status: StatusCode::BAD_REQUEST,
+                code: "malformed_binary",
+                message,
+                field,
+            },
+            BinaryError::Header(json) => ApiError::from(json),
+            BinaryError::Shape { message, field } => {
+                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_input", message)
+                    .with_field(field)
+            }
         }
     }
 }

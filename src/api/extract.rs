@@ -112,6 +112,58 @@ pub async fn json_body(request: Request) -> Result<Bytes, ApiError> {
     read_body(request).await
 }
 
+/// Whether the request declares a binary certificate path: `application/vnd.htsched.path`, or
+/// `application/octet-stream` (whose bytes must then carry the binary path's magic).
+pub fn is_binary_path(headers: &HeaderMap) -> bool {
+    matches!(
+        media_type(headers).as_str(),
+        crate::certify::binary::MEDIA_TYPE | "application/octet-stream"
+    )
+}
+
+/// Read a binary body under its own limit `max_bytes` (`certify.max_binary_body_bytes`), not
+/// the router's JSON limit: a binary path is raw arrays, not text, and the dense benchmark alone
+/// is 352 MB. A declared `Content-Length` above the limit is refused before a byte is read;
+/// either way 413 `body_too_large` names the limit in `field`.
+pub async fn binary_body(request: Request, max_bytes: usize) -> Result<Bytes, ApiError> {
+    let too_large = || {
+        ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "body_too_large",
+            format!(
+                "request body is larger than the server's limit for binary paths \
+                 (`certify.max_binary_body_bytes` = {max_bytes} bytes)"
+            ),
+        )
+        .with_field("certify.max_binary_body_bytes")
+    };
+    let declared = request
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    if declared.is_some_and(|n| n > max_bytes as u64) {
+        return Err(too_large());
+    }
+    match axum::body::to_bytes(request.into_body(), max_bytes).await {
+        Ok(bytes) => Ok(bytes),
+        Err(error) => {
+            let mut source: Option<&(dyn std::error::Error + 'static)> = Some(&error);
+            while let Some(e) = source {
+                if e.is::<http_body_util::LengthLimitError>() {
+                    return Err(too_large());
+                }
+                source = e.source();
+            }
+            Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "bad_body",
+                format!("the request body could not be read: {error}"),
+            ))
+        }
+    }
+}
+
 /// Decode `bytes` strictly as `T` (see the module header for the classification).
 pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
     crate::json::from_slice(bytes).map_err(ApiError::from)

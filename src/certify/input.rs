@@ -56,14 +56,14 @@ pub enum PathSpec {
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PathWire {
-    kind: PathKind,
-    knots: Vec<KnotInput>,
-    interpolation: Option<Interpolation>,
+    pub(crate) kind: PathKind,
+    pub(crate) knots: Vec<KnotInput>,
+    pub(crate) interpolation: Option<Interpolation>,
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
-enum PathKind {
+pub(crate) enum PathKind {
     Knots,
     Samples,
 }

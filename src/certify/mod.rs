@@ -5,6 +5,7 @@
 //! CONTRACT (skeleton): `input`, `output`, `error` types and the entry points below are fixed;
 //! the engine owner implements them and may add fields and modules, but renames none.
 
+pub mod binary;
 pub mod budget;
 pub mod dual_norm;
 pub mod ellipsoid;

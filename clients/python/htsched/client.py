@@ -32,7 +32,7 @@ from typing import (
 
 import numpy as np
 
-from . import _encode
+from . import _encode, binpath
 from ._http import Transport
 from .errors import ConnectionFailed, HtschedError, InvalidInput, NotFound, ServerError, Unprocessable
 
@@ -344,19 +344,33 @@ class Client:
         query.update(params)
         return self._get_json("/v1/examples/ring", query=query)
 
-    def submit_certificate(self, path: Mapping[str, Any]) -> str:
+    def submit_certificate(self, path: Union[Mapping[str, Any], bytes], binary: bool = False) -> str:
         """``POST /v1/certificates``: queue a certificate job and return its id.
 
         Args:
             path: the path of tabular MDPs (SPEC §2.1): ``{gamma, n_states, n_actions, metric?,
-                path, options?}``; numpy arrays are accepted anywhere.
+                path, options?}``; numpy arrays are accepted anywhere. ``bytes`` are sent as
+                an already encoded binary path (:mod:`htsched.binpath`).
+            binary: send the path as a binary path (raw float64 arrays beside a JSON header,
+                :func:`htsched.binpath.encode_path`) rather than JSON: for large kernels, which
+                the server reads in a fraction of the time (and under its own body limit,
+                ``certify.max_binary_body_bytes``).
 
         Raises:
             BadRequest: malformed JSON. Unprocessable: an invalid path (``field`` names it).
             PayloadTooLarge: the body is over the server's limit.
             RateLimited: the pool is full (after the retries).
         """
-        answer = self._post_json("/v1/certificates", path)
+        if binary or isinstance(path, (bytes, bytearray)):
+            answer = self._transport.request(
+                "POST",
+                "/v1/certificates",
+                body=_path_bytes(path),
+                content_type=binpath.MEDIA_TYPE,
+                idempotent=False,
+            ).json()
+        else:
+            answer = self._post_json("/v1/certificates", path)
         return str(answer["id"])
 
     def certificate(self, id: str) -> Dict[str, Any]:
@@ -449,10 +463,11 @@ class Client:
 
     def certify(
         self,
-        path: Mapping[str, Any],
+        path: Union[Mapping[str, Any], bytes],
         wait: bool = False,
         progress: bool = True,
         *,
+        binary: bool = False,
         poll_interval: float = 0.2,
         timeout: Optional[float] = None,
         stream: Optional[IO[str]] = None,
@@ -460,7 +475,9 @@ class Client:
         """Certify a path: submit it, poll the job and return the finished certificate.
 
         Args:
-            path: the path input (SPEC §2.1).
+            path: the path input (SPEC §2.1), or an encoded binary path (``bytes``).
+            binary: send it as a binary path (see :meth:`submit_certificate`); the certificate
+                is the same as for JSON.
             wait: ask the server to answer a small path at once (``?wait=true``); the answer then
                 names no job, so the result's ``id`` is ``None`` (no report can be fetched). A
                 path too large to wait for is polled as usual.
@@ -474,12 +491,13 @@ class Client:
         read_timeout: Any = "default"
         if wait and self.timeout is not None:
             read_timeout = self.timeout + 25.0  # the server waits up to 20 s
+        as_binary = binary or isinstance(path, (bytes, bytearray))
         response = self._transport.request(
             "POST",
             "/v1/certificates",
             query=query,
-            body=_encode.dumps(path),
-            content_type="application/json",
+            body=_path_bytes(path) if as_binary else _encode.dumps(path),
+            content_type=binpath.MEDIA_TYPE if as_binary else "application/json",
             idempotent=False,
             read_timeout=read_timeout,
         )
@@ -497,6 +515,13 @@ class Client:
             timeout=timeout,
             stream=stream,
         )
+
+
+def _path_bytes(path: Union[Mapping[str, Any], bytes]) -> bytes:
+    """A binary path: encoded here, or as given."""
+    if isinstance(path, (bytes, bytearray)):
+        return bytes(path)
+    return binpath.encode_path(path)
 
 
 def _job_failure(id: str, job: Dict[str, Any]) -> HtschedError:
