@@ -31,7 +31,10 @@ fn main() {
     if binary {
         use std::io::Write;
         let bytes = htsched::certify::binary::to_binary(&path).expect("a rectangular path");
-        std::io::stdout().lock().write_all(&bytes).expect("write the binary path");
+        std::io::stdout()
+            .lock()
+            .write_all(&bytes)
+            .expect("write the binary path");
     } else {
         serde_json::to_writer(std::io::stdout().lock(), &path).expect("write JSON");
     }

@@ -120,7 +120,8 @@ fn container(mut header: Value, arrays: &[Arr]) -> Vec<u8> {
         let table: Vec<Value> = arrays
             .iter()
             .map(|a| {
-                let entry = json!({"name": a.name, "dtype": a.dtype, "shape": a.shape, "offset": at});
+                let entry =
+                    json!({"name": a.name, "dtype": a.dtype, "shape": a.shape, "offset": at});
                 at = (at + a.bytes.len() + 63) / 64 * 64;
                 entry
             })
@@ -167,7 +168,12 @@ fn to_container(path: &Value) -> Vec<u8> {
         let sparse = knot["transitions"][0][0][0].is_array();
         if sparse {
             let (mut ptr, mut idx, mut data) = (vec![0i32], Vec::new(), Vec::new());
-            for row in knot["transitions"].as_array().unwrap().iter().flat_map(|x| x.as_array().unwrap()) {
+            for row in knot["transitions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|x| x.as_array().unwrap())
+            {
                 for pair in row.as_array().unwrap() {
                     idx.push(pair[0].as_i64().unwrap() as i32);
                     data.push(pair[1].as_f64().unwrap());
@@ -251,7 +257,9 @@ fn the_library_writer_and_reader_round_trip_every_path_kind() {
 /// Refused by `from_binary` (the container) or by the engine's validation (the values).
 fn refusal(bytes: &[u8]) -> (String, Option<String>, &'static str) {
     match from_binary(bytes) {
-        Err(e @ BinaryError::Malformed { .. }) => (e.to_string(), e.field().map(Into::into), "malformed"),
+        Err(e @ BinaryError::Malformed { .. }) => {
+            (e.to_string(), e.field().map(Into::into), "malformed")
+        }
         Err(e @ BinaryError::Header(_)) => (e.to_string(), e.field().map(Into::into), "header"),
         Err(e @ BinaryError::Shape { .. }) => (e.to_string(), e.field().map(Into::into), "shape"),
         Ok(input) => match certify::assess(&input) {
@@ -302,8 +310,18 @@ fn a_malformed_container_is_refused_naming_what_is_wrong() {
     let good = to_container(&dense_path());
     assert!(from_binary(&good).is_ok());
 
-    check(b"{\"gamma\": 0.9}", "malformed", None, "must start with the magic `HTSPATH\\0`, it starts with `{\"gamma\"`");
-    check(&good[..20], "malformed", None, "truncated: 20 bytes, shorter than the 24-byte prelude");
+    check(
+        b"{\"gamma\": 0.9}",
+        "malformed",
+        None,
+        "must start with the magic `HTSPATH\\0`, it starts with `{\"gamma\"`",
+    );
+    check(
+        &good[..20],
+        "malformed",
+        None,
+        "truncated: 20 bytes, shorter than the 24-byte prelude",
+    );
     let mut v2 = good.clone();
     v2[8] = 2;
     check(&v2, "malformed", None, "format version 2 is not supported");
@@ -312,7 +330,12 @@ fn a_malformed_container_is_refused_naming_what_is_wrong() {
     check(&reserved, "malformed", None, "reserved word");
     check(&good[..100], "malformed", None, "truncated: the header is");
     let cut = good.len() - 8;
-    check(&good[..cut], "malformed", Some("arrays[5]"), "truncated: array `p2` (dtype <f8, shape [3, 2, 3]) ends at byte");
+    check(
+        &good[..cut],
+        "malformed",
+        Some("arrays[5]"),
+        "truncated: array `p2` (dtype <f8, shape [3, 2, 3]) ends at byte",
+    );
     let mut longer = good.clone();
     longer.extend_from_slice(&[0; 16]);
     check(&longer, "malformed", None, "16 bytes follow the last array");
@@ -416,9 +439,7 @@ fn bad_values_in_a_binary_path_get_the_json_paths_messages() {
         "knot 1 (τ=0.5), state 0, action 1: reward must be finite, got NaN",
     );
     check(
-        &edited(|_, arrays| {
-            arrays[3].bytes[0..8].copy_from_slice(&f64::INFINITY.to_le_bytes())
-        }),
+        &edited(|_, arrays| arrays[3].bytes[0..8].copy_from_slice(&f64::INFINITY.to_le_bytes())),
         "engine",
         Some("path.knots[1].transitions[0][0]"),
         "P(s'=0) must be finite, got inf",
@@ -451,11 +472,21 @@ fn a_sparse_kernel_whose_csr_arrays_do_not_hold_together_is_refused() {
     let with = |edit: &dyn Fn(&mut Vec<Arr>)| {
         let mut header = path.clone();
         let mut arrays = Vec::new();
-        for (k, knot) in header["path"]["knots"].as_array_mut().unwrap().iter_mut().enumerate() {
+        for (k, knot) in header["path"]["knots"]
+            .as_array_mut()
+            .unwrap()
+            .iter_mut()
+            .enumerate()
+        {
             arrays.push(f8(&format!("r{k}"), vec![4, 2], floats(&knot["rewards"])));
             knot["rewards"] = json!(format!("r{k}"));
             let (mut ptr, mut idx, mut data) = (vec![0i32], Vec::new(), Vec::new());
-            for row in knot["transitions"].as_array().unwrap().iter().flat_map(|x| x.as_array().unwrap()) {
+            for row in knot["transitions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|x| x.as_array().unwrap())
+            {
                 for pair in row.as_array().unwrap() {
                     idx.push(pair[0].as_i64().unwrap() as i32);
                     data.push(pair[1].as_f64().unwrap());
@@ -465,15 +496,13 @@ fn a_sparse_kernel_whose_csr_arrays_do_not_hold_together_is_refused() {
             arrays.push(i4(&format!("ptr{k}"), &ptr));
             arrays.push(i4(&format!("idx{k}"), &idx));
             arrays.push(f8(&format!("p{k}"), vec![data.len()], data));
-            knot["transitions"] =
-                json!({"indptr": format!("ptr{k}"), "indices": format!("idx{k}"), "data": format!("p{k}")});
+            knot["transitions"] = json!({"indptr": format!("ptr{k}"), "indices": format!("idx{k}"), "data": format!("p{k}")});
         }
         edit(&mut arrays);
         container(header, &arrays)
     };
-    let set_i4 = |a: &mut Arr, i: usize, x: i32| {
-        a.bytes[4 * i..4 * i + 4].copy_from_slice(&x.to_le_bytes())
-    };
+    let set_i4 =
+        |a: &mut Arr, i: usize, x: i32| a.bytes[4 * i..4 * i + 4].copy_from_slice(&x.to_le_bytes());
     let pop = |a: &mut Arr, size: usize| {
         a.bytes.truncate(a.bytes.len() - size);
         a.shape[0] -= 1;
@@ -602,10 +631,20 @@ async fn a_binary_path_posted_over_http_gives_the_json_paths_certificate() {
 async fn a_bad_binary_body_is_refused_in_the_error_shape_naming_the_problem() {
     let app = common::spawn_app().await;
     let binary = "application/vnd.htsched.path";
-    let (status, body) = post_bytes(&app, "", binary, None, dense_path().to_string().into_bytes()).await;
+    let (status, body) = post_bytes(
+        &app,
+        "",
+        binary,
+        None,
+        dense_path().to_string().into_bytes(),
+    )
+    .await;
     assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
     assert_eq!(body["error"]["code"], "malformed_binary");
-    assert!(body["error"]["message"].as_str().unwrap().contains("magic"), "{body}");
+    assert!(
+        body["error"]["message"].as_str().unwrap().contains("magic"),
+        "{body}"
+    );
     let good = to_container(&dense_path());
     let (status, body) = post_bytes(&app, "", binary, None, good[..good.len() - 8].to_vec()).await;
     assert_eq!(status, StatusCode::BAD_REQUEST, "{body}");
@@ -699,9 +738,21 @@ async fn a_binary_path_needs_a_token_and_belongs_to_its_tenant() {
     let (status, body) = post_bytes(&app, "", binary, Some(token_a), good).await;
     assert_eq!(status, StatusCode::ACCEPTED, "{body}");
     let location = body["location"].as_str().unwrap();
-    let other = app.client.get(app.url(location)).bearer_auth(token_b).send().await.unwrap();
+    let other = app
+        .client
+        .get(app.url(location))
+        .bearer_auth(token_b)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(other.status(), StatusCode::NOT_FOUND);
-    let own = app.client.get(app.url(location)).bearer_auth(token_a).send().await.unwrap();
+    let own = app
+        .client
+        .get(app.url(location))
+        .bearer_auth(token_a)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(own.status(), StatusCode::OK);
     app.stop().await;
 }
@@ -721,8 +772,7 @@ async fn the_openapi_document_offers_the_binary_media_type() {
     let content = &doc["paths"]["/v1/certificates"]["post"]["requestBody"]["content"];
     assert!(content["application/json"].is_object(), "{content}");
     assert_eq!(
-        content["application/vnd.htsched.path"]["schema"]["format"],
-        "binary",
+        content["application/vnd.htsched.path"]["schema"]["format"], "binary",
         "{content}"
     );
     assert!(content["application/octet-stream"].is_object(), "{content}");
@@ -748,12 +798,26 @@ fn the_cli_reads_a_binary_path_by_its_magic_or_its_extension() {
     let unnamed = dir.path().join("p.data");
     std::fs::write(&unnamed, to_container(&dense_path())).unwrap();
     let mut certificates = Vec::new();
-    for (input, out) in [(&json_file, "a.json"), (&bin_file, "b.json"), (&unnamed, "c.json")] {
+    for (input, out) in [
+        (&json_file, "a.json"),
+        (&bin_file, "b.json"),
+        (&unnamed, "c.json"),
+    ] {
         let out = dir.path().join(out);
-        let run = htsched().arg("certify").arg(input).arg("--out").arg(&out).output().unwrap();
+        let run = htsched()
+            .arg("certify")
+            .arg(input)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
         let stderr = String::from_utf8_lossy(&run.stderr);
         assert!(run.status.success(), "{stderr}");
-        let format = if input == &json_file { "(JSON)" } else { "(binary)" };
+        let format = if input == &json_file {
+            "(JSON)"
+        } else {
+            "(binary)"
+        };
         assert!(stderr.contains(format), "{stderr}");
         certificates.push(untimed_file(&out));
     }
@@ -773,7 +837,11 @@ fn the_cli_reads_a_binary_path_by_its_magic_or_its_extension() {
         stdin.write_all(&to_container(&dense_path())).unwrap();
     }
     let piped = child.wait_with_output().unwrap();
-    assert!(piped.status.success(), "{}", String::from_utf8_lossy(&piped.stderr));
+    assert!(
+        piped.status.success(),
+        "{}",
+        String::from_utf8_lossy(&piped.stderr)
+    );
     assert_eq!(
         untimed_value(serde_json::from_slice(&piped.stdout).unwrap()),
         certificates[0]
@@ -799,7 +867,10 @@ fn the_cli_refuses_a_bad_binary_path_with_the_field_and_a_failing_exit() {
     let run = htsched().arg("certify").arg(&bad).output().unwrap();
     assert!(!run.status.success());
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(stderr.contains("path.knots[2].transitions[0][1]"), "{stderr}");
+    assert!(
+        stderr.contains("path.knots[2].transitions[0][1]"),
+        "{stderr}"
+    );
     assert!(run.stdout.is_empty());
     let help = htsched().args(["certify", "--help"]).output().unwrap();
     assert!(String::from_utf8_lossy(&help.stdout).contains("HTSPATH"));

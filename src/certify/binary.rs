@@ -241,7 +241,11 @@ struct Array<'a> {
 }
 
 impl Array<'_> {
-    fn floats(&self, field: &str, rank: usize) -> Result<impl Iterator<Item = f64> + '_, BinaryError> {
+    fn floats(
+        &self,
+        field: &str,
+        rank: usize,
+    ) -> Result<impl Iterator<Item = f64> + '_, BinaryError> {
         if self.dtype != Dtype::F8 {
             return Err(shape(
                 field,
@@ -351,12 +355,11 @@ pub fn from_binary(bytes: &[u8]) -> Result<PathInput, BinaryError> {
         )));
     }
     let data_start = PRELUDE_BYTES + header_len as usize;
-    let header: Header = crate::json::from_slice(&bytes[PRELUDE_BYTES..data_start]).map_err(
-        |mut e| {
+    let header: Header =
+        crate::json::from_slice(&bytes[PRELUDE_BYTES..data_start]).map_err(|mut e| {
             e.message = format!("invalid binary path header: {}", e.message);
             BinaryError::Header(e)
-        },
-    )?;
+        })?;
     let arrays = locate_arrays(&header.arrays, bytes, data_start)?;
     let mut used = BTreeSet::new();
     let mut get = |name: &str, field: &str| lookup(&arrays, &mut used, name, field);
@@ -524,9 +527,7 @@ fn locate_arrays<'a>(
 fn nest2(array: &Array, values: impl Iterator<Item = f64>) -> Vec<Vec<f64>> {
     let (n, m) = (array.shape[0], array.shape[1]);
     let mut values = values;
-    (0..n)
-        .map(|_| values.by_ref().take(m).collect())
-        .collect()
+    (0..n).map(|_| values.by_ref().take(m).collect()).collect()
 }
 
 /// A 3-D array as rows of rows (shape [n, m, l]).
@@ -534,11 +535,7 @@ fn nest3(array: &Array, values: impl Iterator<Item = f64>) -> Vec<Vec<Vec<f64>>>
     let (n, m, l) = (array.shape[0], array.shape[1], array.shape[2]);
     let mut values = values;
     (0..n)
-        .map(|_| {
-            (0..m)
-                .map(|_| values.by_ref().take(l).collect())
-                .collect()
-        })
+        .map(|_| (0..m).map(|_| values.by_ref().take(l).collect()).collect())
         .collect()
 }
 
@@ -667,7 +664,9 @@ pub fn to_binary(input: &PathInput) -> Result<Vec<u8>, String> {
             TransitionsInput::Dense(p) => {
                 let a = p.first().map_or(0, Vec::len);
                 let s = p.first().and_then(|x| x.first()).map_or(0, Vec::len);
-                if p.iter().any(|x| x.len() != a || x.iter().any(|row| row.len() != s)) {
+                if p.iter()
+                    .any(|x| x.len() != a || x.iter().any(|row| row.len() != s))
+                {
                     return Err(format!("knot {k}: the transitions are ragged"));
                 }
                 let data = floats_le(p.iter().flatten().flatten());
@@ -737,7 +736,8 @@ pub fn to_binary(input: &PathInput) -> Result<Vec<u8>, String> {
     };
     let data_start = (PRELUDE_BYTES + room).next_multiple_of(8);
     let header_len = data_start - PRELUDE_BYTES;
-    let mut out = Vec::with_capacity(data_start + arrays.iter().map(|(_, d)| d.len() + 8).sum::<usize>());
+    let mut out =
+        Vec::with_capacity(data_start + arrays.iter().map(|(_, d)| d.len() + 8).sum::<usize>());
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&VERSION.to_le_bytes());
     out.extend_from_slice(&0u32.to_le_bytes());
