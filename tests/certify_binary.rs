@@ -395,7 +395,7 @@ fn a_malformed_container_is_refused_naming_what_is_wrong() {
     check(
         &edited(|header, _| header["path"]["knots"][0]["colour"] = json!("red")),
         "header",
-        Some("path.knots[0]"),
+        Some("path.knots[0].colour"),
         "unknown field `colour`",
     );
     // Offsets: misaligned, inside the header, overlapping.
