@@ -114,15 +114,15 @@ fn floats(v: &Value) -> Vec<f64> {
 
 /// The documented layout: prelude, header (with `arrays` filled in), arrays at 64-byte offsets.
 fn container(mut header: Value, arrays: &[Arr]) -> Vec<u8> {
-    let mut room = 0;
+    let mut room: usize = 0;
     let text = loop {
-        let mut at = (24 + room + 63) / 64 * 64;
+        let mut at = (24 + room).next_multiple_of(64);
         let table: Vec<Value> = arrays
             .iter()
             .map(|a| {
                 let entry =
                     json!({"name": a.name, "dtype": a.dtype, "shape": a.shape, "offset": at});
-                at = (at + a.bytes.len() + 63) / 64 * 64;
+                at = (at + a.bytes.len()).next_multiple_of(64);
                 entry
             })
             .collect();
@@ -133,7 +133,7 @@ fn container(mut header: Value, arrays: &[Arr]) -> Vec<u8> {
         }
         room = text.len() + 32;
     };
-    let start = (24 + room + 63) / 64 * 64;
+    let start = (24 + room).next_multiple_of(64);
     let mut out = b"HTSPATH\0".to_vec();
     out.extend_from_slice(&1u32.to_le_bytes());
     out.extend_from_slice(&0u32.to_le_bytes());
@@ -544,7 +544,16 @@ fn a_sparse_kernel_whose_csr_arrays_do_not_hold_together_is_refused() {
         "array `p0` has 15 probabilities but `idx0` has 16 next states",
     );
     check(
-        &with(&|arrays| arrays[2].dtype = "<f8"),
+        &with(&|arrays| {
+            // the same next states as floats: a well-formed float array where integers belong
+            let floats: Vec<u8> = arrays[2]
+                .bytes
+                .chunks(4)
+                .flat_map(|b| f64::from(i32::from_le_bytes(b.try_into().unwrap())).to_le_bytes())
+                .collect();
+            arrays[2].bytes = floats;
+            arrays[2].dtype = "<f8";
+        }),
         "shape",
         Some("path.knots[0].transitions.indices"),
         "array `idx0` must have an integer dtype",
@@ -771,9 +780,16 @@ async fn the_openapi_document_offers_the_binary_media_type() {
         .unwrap();
     let content = &doc["paths"]["/v1/certificates"]["post"]["requestBody"]["content"];
     assert!(content["application/json"].is_object(), "{content}");
+    // the binary media types name one schema: a string of format binary
+    let schema = &content["application/vnd.htsched.path"]["schema"];
+    let name = schema["$ref"]
+        .as_str()
+        .and_then(|r| r.strip_prefix("#/components/schemas/"))
+        .unwrap_or_else(|| panic!("{content}"));
     assert_eq!(
-        content["application/vnd.htsched.path"]["schema"]["format"], "binary",
-        "{content}"
+        doc["components"]["schemas"][name]["format"], "binary",
+        "{}",
+        doc["components"]["schemas"][name]
     );
     assert!(content["application/octet-stream"].is_object(), "{content}");
     app.stop().await;

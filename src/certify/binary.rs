@@ -44,6 +44,9 @@ use super::input::{
 };
 use crate::json::JsonError;
 
+/// A sparse kernel as the JSON gives it: per state, per action, the `(s', p)` pairs.
+type SparseKernel = Vec<Vec<Vec<(usize, f64)>>>;
+
 /// The first 8 bytes of every binary path.
 pub const MAGIC: &[u8; 8] = b"HTSPATH\0";
 /// The only version written and read.
@@ -476,7 +479,7 @@ fn locate_arrays<'a>(
                 ),
             ));
         }
-        let end = entry.offset.checked_add(len).unwrap_or(u64::MAX);
+        let end = entry.offset.saturating_add(len);
         if end > bytes.len() as u64 {
             return Err(malformed_at(
                 &field,
@@ -548,14 +551,14 @@ fn sparse_rows(
     indptr: &Array,
     indices: &Array,
     data: &Array,
-) -> Result<Vec<Vec<Vec<(usize, f64)>>>, BinaryError> {
+) -> Result<SparseKernel, BinaryError> {
     let f_indptr = format!("{base}.indptr");
     let f_indices = format!("{base}.indices");
     let f_data = format!("{base}.data");
     let ptr = indptr.integers(&f_indptr)?;
     let idx = indices.integers(&f_indices)?;
     let probs: Vec<f64> = data.floats(&f_data, 1)?.collect();
-    let rows = S.checked_mul(A).unwrap_or(usize::MAX);
+    let rows = S.saturating_mul(A);
     if ptr.len() != rows.saturating_add(1) {
         return Err(shape(
             &f_indptr,
