@@ -6,13 +6,15 @@
 # server. Not part of CI: generated inputs make its run time vary (minutes).
 #
 # Every check runs. scripts/schemathesis.toml lets the positive-data check (ST202) accept the one
-# status that five operations give for rules JSON Schema cannot state (cross-field bounds of a
+# status that six operations give for rules JSON Schema cannot state (cross-field bounds of a
 # session config, a path of MDPs, columns that depend on the session's features, the ring
 # example's joint size), as `st explain ST202` advises; nothing else is relaxed.
 #
-# Last run (2026-12-15, MAX_EXAMPLES=10, debug build, 2 cores): 1,502 cases, all passed. The run
-# before the toml and the int64 query fix: 4 ST202 (the cross-field rules) and 1 ST201 (a
-# `wait_ms` past i64::MAX was accepted; now 400 naming it).
+# Last run (2026-12-15, MAX_EXAMPLES=10, debug build, 2 cores, 18 operations with PUT
+# /v1/sessions/{id} and binary certificate paths): 2,287 cases, all passed. Before the toml
+# covered those two: 2 ST202 (a config's cross-field rule on PUT; random bytes as a binary path).
+# Earlier, before the toml and the int64 query fix: 4 ST202 (the cross-field rules) and 1 ST201
+# (a `wait_ms` past i64::MAX was accepted; now 400 naming it).
 #
 #   bash scripts/schemathesis.sh                # HTSCHED_BIN, else target/debug/htsched
 #   MAX_EXAMPLES=50 TIME_LIMIT=600 bash scripts/schemathesis.sh
