@@ -199,11 +199,28 @@ struct Shared {
     persist: OnceLock<Persist>,
 }
 
-/// The files of persisted jobs: `{id}.input.json` from submission until the outcome is
-/// written, `{id}.done.cbor` once finished (CBOR: a certificate may hold non-finite values).
-/// Each is written to a temporary name, synced and renamed, so a file is whole or absent.
+/// The files of persisted jobs: the input from submission until the outcome is written, then
+/// `{id}.done.cbor` (CBOR: a certificate may hold non-finite values). Each is written to a
+/// temporary name, synced and renamed, so a file is whole or absent.
+///
+/// The input is `{id}.input.bin`: [`INPUT_MAGIC`], the u64 little-endian length of a small JSON
+/// of the owner and the submission time, that JSON, then the path as the binary container of
+/// [`super::binary`]. A dense path of S = 1000, A = 4 and 11 knots is then 352 MB copied instead
+/// of 969 MB of JSON printed before the 202 and parsed again at start-up. A path no container
+/// can hold (ragged knot arrays, which the engine refuses when the job runs) is kept as
+/// `{id}.input.json`, the one format of earlier versions, which is still read.
 struct Persist {
     dir: PathBuf,
+}
+
+/// The first 8 bytes of a saved binary input.
+const INPUT_MAGIC: &[u8; 8] = b"HTSJOB1\0";
+
+/// What a saved binary input holds beside the path.
+#[derive(Serialize, Deserialize)]
+struct SavedInputMeta {
+    owner: String,
+    submitted_ms: u64,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -245,7 +262,11 @@ fn failure_code(code: &str) -> &'static str {
 }
 
 impl Persist {
-    fn input_path(&self, id: &str) -> PathBuf {
+    fn binary_input_path(&self, id: &str) -> PathBuf {
+        self.dir.join(format!("{id}.input.bin"))
+    }
+
+    fn json_input_path(&self, id: &str) -> PathBuf {
         self.dir.join(format!("{id}.input.json"))
     }
 
@@ -253,33 +274,83 @@ impl Persist {
         self.dir.join(format!("{id}.done.cbor"))
     }
 
-    fn write(&self, path: &Path, bytes: &[u8]) -> io::Result<()> {
+    /// Write `parts` one after the other as the file `path`.
+    fn write(&self, path: &Path, parts: &[&[u8]]) -> io::Result<()> {
         let temp = path.with_extension("tmp");
         {
             use std::io::Write;
-            let mut file = std::fs::File::create(&temp)?;
-            file.write_all(bytes)?;
-            file.sync_all()?;
+            let mut file = std::io::BufWriter::new(std::fs::File::create(&temp)?);
+            for part in parts {
+                file.write_all(part)?;
+            }
+            file.into_inner().map_err(|e| e.into_error())?.sync_all()?;
         }
         std::fs::rename(&temp, path)?;
         crate::durability::wal::sync_dir(&self.dir)
     }
 
     fn save_input(&self, id: &str, saved: &SavedInput) -> io::Result<()> {
-        let bytes = serde_json::to_vec(saved).map_err(io::Error::other)?;
-        self.write(&self.input_path(id), &bytes)
+        let Ok(container) = super::binary::to_binary(&saved.input) else {
+            let bytes = serde_json::to_vec(saved).map_err(io::Error::other)?;
+            return self.write(&self.json_input_path(id), &[&bytes]);
+        };
+        let meta = serde_json::to_vec(&SavedInputMeta {
+            owner: saved.owner.clone(),
+            submitted_ms: saved.submitted_ms,
+        })
+        .map_err(io::Error::other)?;
+        let length = (meta.len() as u64).to_le_bytes();
+        self.write(
+            &self.binary_input_path(id),
+            &[INPUT_MAGIC, &length, &meta, &container],
+        )
+    }
+
+    /// The saved input of `id`, in whichever of the two formats it was written.
+    fn read_input(&self, id: &str) -> io::Result<SavedInput> {
+        let binary = self.binary_input_path(id);
+        if !binary.exists() {
+            let bytes = std::fs::read(self.json_input_path(id))?;
+            return serde_json::from_slice(&bytes).map_err(io::Error::other);
+        }
+        let bytes = std::fs::read(binary)?;
+        let invalid = |what: &str| io::Error::new(io::ErrorKind::InvalidData, what.to_owned());
+        let rest = bytes
+            .strip_prefix(INPUT_MAGIC)
+            .ok_or_else(|| invalid("not a saved input: bad magic"))?;
+        let (length, rest) = rest
+            .split_first_chunk::<8>()
+            .ok_or_else(|| invalid("a saved input cut short"))?;
+        let length = usize::try_from(u64::from_le_bytes(*length))
+            .ok()
+            .filter(|&n| n <= rest.len())
+            .ok_or_else(|| invalid("a saved input cut short"))?;
+        let (meta, container) = rest.split_at(length);
+        let meta: SavedInputMeta = serde_json::from_slice(meta).map_err(io::Error::other)?;
+        let input = super::binary::from_binary(container)
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, e.to_string()))?;
+        Ok(SavedInput {
+            owner: meta.owner,
+            submitted_ms: meta.submitted_ms,
+            input,
+        })
+    }
+
+    fn remove_input(&self, id: &str) {
+        let _ = std::fs::remove_file(self.binary_input_path(id));
+        let _ = std::fs::remove_file(self.json_input_path(id));
     }
 
     fn save_done(&self, id: &str, saved: &SavedJob) -> io::Result<()> {
         let mut bytes = Vec::new();
         ciborium::into_writer(saved, &mut bytes).map_err(io::Error::other)?;
-        self.write(&self.done_path(id), &bytes)?;
-        let _ = std::fs::remove_file(self.input_path(id));
+        self.write(&self.done_path(id), &[&bytes])?;
+        self.remove_input(id);
         Ok(())
     }
 
     fn remove(&self, id: &str) {
-        let _ = std::fs::remove_file(self.input_path(id));
+        self.remove_input(id);
         let _ = std::fs::remove_file(self.done_path(id));
     }
 }
@@ -514,7 +585,10 @@ impl JobQueue {
             };
             if let Some(id) = name.strip_suffix(".done.cbor") {
                 done.push(id.to_owned());
-            } else if let Some(id) = name.strip_suffix(".input.json") {
+            } else if let Some(id) = name
+                .strip_suffix(".input.bin")
+                .or_else(|| name.strip_suffix(".input.json"))
+            {
                 inputs.push(id.to_owned());
             } else if name.ends_with(".tmp") {
                 let _ = std::fs::remove_file(&path);
@@ -572,11 +646,10 @@ impl JobQueue {
         let _ = self.shared.persist.set(persist);
         let persist = self.shared.persist.get().expect("just set");
         let mut unfinished: Vec<(u64, String, SavedInput)> = Vec::new();
+        inputs.sort();
+        inputs.dedup();
         for id in inputs.into_iter().filter(|id| !done.contains(id)) {
-            let read = std::fs::read(persist.input_path(&id)).and_then(|bytes| {
-                serde_json::from_slice::<SavedInput>(&bytes).map_err(io::Error::other)
-            });
-            match read {
+            match persist.read_input(&id) {
                 Ok(saved) => unfinished.push((saved.submitted_ms, id, saved)),
                 Err(error) => {
                     // Never silently gone: a failed job that says why.
@@ -1395,7 +1468,34 @@ mod tests {
         };
         let persist = queue.shared.persist.get().unwrap();
         persist.save_input("pending", &saved).unwrap();
-        std::fs::write(persist.input_path("unreadable"), b"{not json").unwrap();
+        assert!(
+            persist.binary_input_path("pending").exists(),
+            "a path is kept as the binary container"
+        );
+        let back = persist.read_input("pending").unwrap();
+        assert_eq!((back.owner.as_str(), back.submitted_ms), ("team-b", 5));
+        assert_eq!(
+            serde_json::to_value(&back.input).unwrap(),
+            serde_json::to_value(input()).unwrap(),
+            "the container gives back the very input"
+        );
+        // Ragged knot arrays fit no container: kept as JSON, and the engine refuses them.
+        let mut ragged = input();
+        match &mut ragged.path {
+            crate::certify::PathSpec::Knots { knots, .. }
+            | crate::certify::PathSpec::Samples { knots } => knots[0].rewards[1].pop(),
+        };
+        let ragged = SavedInput {
+            owner: "team-b".into(),
+            submitted_ms: 6,
+            input: ragged,
+        };
+        persist.save_input("ragged", &ragged).unwrap();
+        assert!(persist.json_input_path("ragged").exists());
+        std::fs::write(persist.json_input_path("unreadable"), b"{not json").unwrap();
+        let mut cut = std::fs::read(persist.binary_input_path("pending")).unwrap();
+        cut.truncate(cut.len() - 8);
+        std::fs::write(persist.binary_input_path("cut"), cut).unwrap();
         drop(queue);
 
         let again = JobQueue::new(1, 4);
@@ -1404,8 +1504,8 @@ mod tests {
             report,
             RecoveredJobs {
                 finished: 1,
-                requeued: 1,
-                failed: 1
+                requeued: 2,
+                failed: 2
             }
         );
         let back = again
@@ -1427,15 +1527,20 @@ mod tests {
             JobStatus::Done,
             "the unfinished job ran again"
         );
-        let lost = again.get("unreadable").unwrap();
-        assert_eq!(lost.status, JobStatus::Failed);
-        assert_eq!(lost.error.unwrap().code, "interrupted");
+        let refused = finished(&again, "ragged");
+        assert_eq!(refused.status, JobStatus::Failed);
+        assert_eq!(refused.error.unwrap().code, "invalid_input");
+        for id in ["unreadable", "cut"] {
+            let lost = again.get(id).unwrap();
+            assert_eq!(lost.status, JobStatus::Failed, "{id}");
+            assert_eq!(lost.error.unwrap().code, "interrupted", "{id}");
+        }
         // A deleted job leaves nothing behind.
         assert!(again.delete_as("team-a", &done.id));
         drop(again);
         let third = JobQueue::new(1, 4);
         let report = third.persist_in(dir.path()).unwrap();
-        assert_eq!((report.finished, report.requeued), (2, 0));
+        assert_eq!((report.finished, report.requeued), (4, 0));
         assert!(third.get(&done.id).is_none());
     }
 }
