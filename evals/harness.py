@@ -467,6 +467,10 @@ def compare(task: Task, plan_t: dict, results: dict, seeds: list[int]) -> dict:
         if err:
             row["error"] = err
         row["mean"], row["se"] = mean_se(vals)
+        for phase in ("regret_burn_in", "regret_moving"):
+            pv = [o.get(phase) for o in outs]
+            if all(isinstance(v, (int, float)) for v in pv):
+                row[f"{phase}_mean"] = float(np.mean(pv))
         cpt = [o.get("_summary", {}).get("changes_per_100_ticks") for o in outs]
         cpt = [c for c in cpt if c is not None]
         if cpt:
@@ -550,6 +554,14 @@ def targets(tasks: dict, tables: dict, cfg: dict, results: dict) -> dict:
             rec = (st["mean"] - pol["mean"]) / gap
             ok = math.isfinite(rec) and rec >= tc["recover_fraction"]
             cells[n] = {"recovered": rec, "gap_rel": gap / abs(hs["mean"]), "pass": ok}
+            # Where the gap lies (regret tasks with a burn-in): the verdict above is the target's
+            # own definition; these say how much of the gap a policy at base on the stationary
+            # burn-in could not touch, and what it recovered over the moving phase alone.
+            if all("regret_moving_mean" in r for r in (pol, hs, st)):
+                gap_mv = st["regret_moving_mean"] - hs["regret_moving_mean"]
+                cells[n]["burn_in_share"] = (st["regret_burn_in_mean"] - hs["regret_burn_in_mean"]) / gap
+                cells[n]["recovered_moving"] = ((st["regret_moving_mean"] - pol["regret_moving_mean"]) / gap_mv
+                                                if abs(gap_mv) > 1e-12 * abs(gap) else math.nan)
             verdicts.append(ok)
         res["b"] = {"cells": cells, "verdict": _verdict(verdicts)}
         # (c) from the hindsight-tuned base

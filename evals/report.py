@@ -231,7 +231,11 @@ def targets_markdown(doc: dict) -> str:
             if isinstance(v, str):
                 parts.append(f"{n}: {v[:40]}")
             elif "recovered" in v:
-                parts.append(f"{n}: {fmt(v['recovered'], pct=True)} of a {fmt(abs(v['gap_rel']), pct=True).lstrip('+')} gap")
+                cell = f"{n}: {fmt(v['recovered'], pct=True)} of a {fmt(abs(v['gap_rel']), pct=True).lstrip('+')} gap"
+                if "recovered_moving" in v:
+                    cell += (f" ({fmt(v['burn_in_share'], pct=True).lstrip('+')} of it in the burn-in;"
+                             f" moving phase alone {fmt(v['recovered_moving'], pct=True)})")
+                parts.append(cell)
             else:
                 parts.append(f"{n}: no gap")
         return f"**{c['verdict']}** " + "; ".join(parts)

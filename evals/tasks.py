@@ -92,6 +92,17 @@ def _drifts(Qs: np.ndarray, taus: np.ndarray):
     return dq, dtau
 
 
+def _phase_split(regret: list, checks, h: int, burn_in: int, diverged: bool) -> dict:
+    """The run's regret split at the end of the stationary burn-in (checks ≤ burn_in, then the
+    moving phase). A schedule held at base on a stationary stream cannot change the first part,
+    so the report shows the share of a gap that lies in each (SPEC 1.5, evals/README.md)."""
+    if diverged:
+        return {"regret_burn_in": math.nan, "regret_moving": math.nan}
+    x = np.asarray(checks[: len(regret)])
+    c = np.asarray(regret, float) * h
+    return {"regret_burn_in": float(c[x <= burn_in].sum()), "regret_moving": float(c[x > burn_in].sum())}
+
+
 # --------------------------------------------------------------------------------------------
 # Ring + Q-learning
 # --------------------------------------------------------------------------------------------
@@ -224,6 +235,7 @@ class RingTask(Task):
             "mean_reward": float(np.mean(ret)) if ret else math.nan,
             "curve": regret,
             "curve_x": tr["checks"][: len(regret)].tolist(),
+            **_phase_split(regret, tr["checks"], h, c["burn_in"], diverged),
             "tracking_error": track,
             "eta_applied": etas,
             "diverged": diverged,
@@ -512,6 +524,7 @@ class PlanningTask(RingTask):
             "mean_reward": float(np.mean(ret)) if ret else math.nan,
             "curve": regret,
             "curve_x": tr["checks"][: len(regret)].tolist(),
+            **_phase_split(regret, tr["checks"], h, c["burn_in"], diverged),
             "depth_applied": depths,
             "budget_applied": budgets,
             "compute_ratio": spent / (C_fix * T),
