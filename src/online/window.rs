@@ -543,6 +543,9 @@ impl Windows {
     /// Move the windows to tick `t`: R = (t−w1, t], O = (t−2·w1, t−w1]. Steps are signed so the
     /// early ticks (t < 2·w1) need no special case.
     pub fn advance(&mut self, t: u64, w1: u64) {
+        if self.tabular {
+            return self.advance_tabular(t, w1);
+        }
         let t = t as i128;
         let w1 = w1 as i128;
         while self.in_r < self.tail && self.steps[self.slot(self.in_r)] as i128 <= t {
@@ -557,6 +560,86 @@ impl Windows {
         while self.head < self.in_o && self.steps[self.slot(self.head)] as i128 <= t - 2 * w1 {
             self.remove(self.head, OLD);
             self.evict_head();
+        }
+    }
+
+    /// [`Self::advance`] for a tabular session: the same moves in the same order, through
+    /// [`Self::add_tabular`] and [`Self::remove_tabular`]. Every transition passes through here
+    /// four times (into R, R → O, out of O), which made it the largest entry of the ingest
+    /// profile (docs/capacity.md, "Ingest hot path").
+    fn advance_tabular(&mut self, t: u64, w1: u64) {
+        let t = t as i128;
+        let w1 = w1 as i128;
+        while self.in_r < self.tail {
+            let row = self.slot(self.in_r);
+            if self.steps[row] as i128 > t {
+                break;
+            }
+            self.add_tabular::<RECENT>(row);
+            self.in_r += 1;
+        }
+        while self.in_o < self.in_r {
+            let row = self.slot(self.in_o);
+            if self.steps[row] as i128 > t - w1 {
+                break;
+            }
+            self.remove_tabular::<RECENT>(row);
+            self.add_tabular::<OLD>(row);
+            self.in_o += 1;
+        }
+        while self.head < self.in_o {
+            let row = self.slot(self.head);
+            if self.steps[row] as i128 > t - 2 * w1 {
+                break;
+            }
+            self.remove_tabular::<OLD>(row);
+            self.evict_head();
+        }
+    }
+
+    /// [`Self::add`] of ring row `row` to window `W` of a tabular session: the same integer and
+    /// floating-point operations in the same order, without the φ and cluster branches and with
+    /// the window fixed at compile time.
+    #[inline(always)]
+    fn add_tabular<const W: usize>(&mut self, row: usize) {
+        let k = self.keys[row] as usize;
+        let r = self.rewards[row];
+        let nx = &mut self.next_accs[self.nexts[row] as usize];
+        let old = nx.c[W];
+        nx.c[W] += 1;
+        let other = nx.c[1 - W];
+        let acc = &mut self.accs[k];
+        acc.s2[2 * W] += 2 * old + 1;
+        acc.s2[1] += other;
+        acc.n[W] += 1;
+        acc.sum_r[W] += r;
+        acc.sum_rr[W] += r * r;
+    }
+
+    /// [`Self::remove`] of ring row `row` from window `W` of a tabular session (see
+    /// [`Self::add_tabular`]); a window that empties has its sums reset to 0.
+    #[inline(always)]
+    fn remove_tabular<const W: usize>(&mut self, row: usize) {
+        let k = self.keys[row] as usize;
+        let r = self.rewards[row];
+        let nx = &mut self.next_accs[self.nexts[row] as usize];
+        let old = nx.c[W];
+        nx.c[W] -= 1;
+        let other = nx.c[1 - W];
+        let acc = &mut self.accs[k];
+        acc.s2[2 * W] -= 2 * old - 1;
+        acc.s2[1] -= other;
+        acc.n[W] -= 1;
+        if acc.n[W] == 0 {
+            acc.sum_r[W] = 0.0;
+            acc.sum_rr[W] = 0.0;
+            acc.sum_phi2[W] = 0.0;
+            acc.sc2[W] = 0.0;
+            acc.nc_sc[W] = 0.0;
+            acc.phi_sc2[W] = 0.0;
+        } else {
+            acc.sum_r[W] -= r;
+            acc.sum_rr[W] -= r * r;
         }
     }
 
@@ -874,6 +957,56 @@ mod tests {
         assert!((d.dp - 0.5f64.sqrt()).abs() < 1e-15);
         assert_eq!(d.dr, 0.0);
         assert_eq!(d.visits, 8.0);
+    }
+
+    /// The generic moves of [`Windows::advance`], which tabular sessions no longer take.
+    fn advance_generic(w: &mut Windows, t: u64, w1: u64) {
+        let (t, w1) = (t as i128, w1 as i128);
+        while w.in_r < w.tail && w.steps[w.slot(w.in_r)] as i128 <= t {
+            w.add(w.in_r, RECENT);
+            w.in_r += 1;
+        }
+        while w.in_o < w.in_r && w.steps[w.slot(w.in_o)] as i128 <= t - w1 {
+            w.remove(w.in_o, RECENT);
+            w.add(w.in_o, OLD);
+            w.in_o += 1;
+        }
+        while w.head < w.in_o && w.steps[w.slot(w.head)] as i128 <= t - 2 * w1 {
+            w.remove(w.head, OLD);
+            w.evict_head();
+        }
+    }
+
+    #[test]
+    fn the_tabular_advance_leaves_the_same_bits_as_the_generic_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (mut fast, mut generic) = (
+            Windows::new(true, 0, 1 << 20, 1),
+            Windows::new(true, 0, 1 << 20, 1),
+        );
+        let mut step = 0u64;
+        for tick in 1..=60u64 {
+            // Bursts and gaps, so keys and windows empty and refill.
+            let rows = rng.random_range(0..400u64);
+            for _ in 0..rows {
+                step += rng.random_range(0..2u64);
+                let (key, next) = (rng.random_range(0..30u64), rng.random_range(0..6u64));
+                let r = rng.random_range(-1.0..1.0f64);
+                fast.push_tabular(step, key, r, next);
+                generic.push_tabular(step, key, r, next);
+            }
+            let t = step.max(tick * 50);
+            fast.advance(t, 120);
+            advance_generic(&mut generic, t, 120);
+            step = t;
+            assert_eq!(fast, generic, "tick {tick}");
+            for (a, b) in fast.accs.iter().zip(&generic.accs) {
+                assert_eq!(a.sum_r.map(f64::to_bits), b.sum_r.map(f64::to_bits));
+                assert_eq!(a.sum_rr.map(f64::to_bits), b.sum_rr.map(f64::to_bits));
+            }
+        }
+        assert!(fast.live_keys() > 0);
     }
 
     #[test]
