@@ -32,7 +32,7 @@ use crate::online::{
     IngestOutcome, QSnapshot, Schedule, SessionHandle, SnapshotOutcome, TransitionBatch,
 };
 use crate::state::AppState;
-use crate::wire::pb;
+use crate::wire::{self, pb};
 
 /// Ingest transitions: a columnar JSON batch (validated whole) or an NDJSON stream (per line).
 #[utoipa::path(post, path = "/v1/sessions/{id}/transitions", tag = "sessions",
@@ -63,9 +63,13 @@ pub async fn post_transitions(
     let kind = body_kind(request.headers(), INGEST_BODIES)?;
     let decode_batch: fn(&[u8]) -> Result<TransitionBatch, ApiError> = match kind {
         BodyKind::Json => |bytes: &[u8]| decode::<TransitionBatch>(bytes),
-        BodyKind::Protobuf => |bytes: &[u8]| {
-            let message: pb::TransitionBatch = decode_protobuf(bytes)?;
-            Ok(TransitionBatch::try_from(message)?)
+        // Packed numeric columns straight into the domain batch; prost for everything else.
+        BodyKind::Protobuf => |bytes: &[u8]| match wire::decode_packed_batch(bytes) {
+            Some(batch) => Ok(batch),
+            None => {
+                let message: pb::TransitionBatch = decode_protobuf(bytes)?;
+                Ok(TransitionBatch::try_from(message)?)
+            }
         },
         BodyKind::Ndjson => {
             return Ok(ingest_ndjson(state, sessions, handle, request.into_body()).await)

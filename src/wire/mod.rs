@@ -77,6 +77,108 @@ impl TryFrom<pb::TransitionBatch> for TransitionBatch {
     }
 }
 
+/// Decode a `TransitionBatch` body made only of packed numeric columns (`t`, `s`, `r`,
+/// `s_next`, `key`, `a_ids`: what a tabular trainer or a vector session with explicit keys
+/// sends) straight into the domain batch, each column reserved to its exact length, with no
+/// prost message in between. `None` for every other body: row columns, a snapshot, the JSON-only
+/// `a`, unpacked or unknown fields, multi-byte tags, and anything malformed. The caller then
+/// decodes with prost and [`TryFrom`], so every refusal and its message stay those of the
+/// general path, and for the bodies taken here the result is the one that path gives (empty
+/// columns absent, `a_ids` as [`ActionColumn::Ids`]; a column sent in several pieces is
+/// concatenated, as prost does).
+///
+/// Why: prost grows each packed vector one push at a time and the conversion then moves the
+/// columns again; this was most of the protobuf decode in the ingest profile
+/// (docs/capacity.md, "Ingest hot path").
+pub fn decode_packed_batch(bytes: &[u8]) -> Option<TransitionBatch> {
+    let (mut t, mut s, mut r, mut s_next, mut key, mut a_ids) = (
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+    );
+    let mut rest = bytes;
+    while let Some((&tag, after)) = rest.split_first() {
+        let (len, used) = varint(after)?;
+        let end = used.checked_add(usize::try_from(len).ok()?)?;
+        let field = after.get(used..end)?;
+        rest = &after[end..];
+        // Field number << 3 | wire type 2 (length-delimited, i.e. packed).
+        match tag {
+            0x0a => packed_varints(field, &mut t)?,
+            0x12 => packed_varints(field, &mut s)?,
+            0x22 => packed_doubles(field, &mut r)?,
+            0x2a => packed_varints(field, &mut s_next)?,
+            0x32 => packed_varints(field, &mut key)?,
+            0x52 => packed_varints(field, &mut a_ids)?,
+            _ => return None,
+        }
+    }
+    Some(TransitionBatch {
+        t: column(t),
+        s: column(s),
+        a: column(a_ids).map(ActionColumn::Ids),
+        r,
+        s_next: column(s_next),
+        key: column(key),
+        state: None,
+        phi_next: None,
+        snapshot: None,
+    })
+}
+
+/// One base-128 varint at the start of `bytes` and its length, as prost reads it (at most ten
+/// bytes, the tenth below 2); `None` where prost would refuse it.
+#[inline]
+fn varint(bytes: &[u8]) -> Option<(u64, usize)> {
+    let mut value = 0u64;
+    for (i, &b) in bytes.iter().take(10).enumerate() {
+        if i == 9 && b >= 0x02 {
+            return None;
+        }
+        value |= u64::from(b & 0x7f) << (7 * i);
+        if b < 0x80 {
+            return Some((value, i + 1));
+        }
+    }
+    None
+}
+
+/// Append the varints of a packed field; `None` if one is truncated or invalid.
+fn packed_varints(mut field: &[u8], out: &mut Vec<u64>) -> Option<()> {
+    if field.last().is_some_and(|&b| b >= 0x80) {
+        return None;
+    }
+    // Every varint ends with the one byte of it below 0x80.
+    out.reserve(field.iter().filter(|&&b| b < 0x80).count());
+    while let Some((&b, rest)) = field.split_first() {
+        if b < 0x80 {
+            out.push(u64::from(b));
+            field = rest;
+        } else {
+            let (value, used) = varint(field)?;
+            out.push(value);
+            field = &field[used..];
+        }
+    }
+    Some(())
+}
+
+/// Append the little-endian doubles of a packed field; `None` unless it is whole doubles.
+fn packed_doubles(field: &[u8], out: &mut Vec<f64>) -> Option<()> {
+    if field.len() % 8 != 0 {
+        return None;
+    }
+    out.extend(
+        field
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("chunks of 8"))),
+    );
+    Some(())
+}
+
 impl From<pb::QSnapshot> for QSnapshot {
     fn from(snapshot: pb::QSnapshot) -> Self {
         QSnapshot {
@@ -270,6 +372,111 @@ mod tests {
         assert_eq!(batch.a, Some(ActionColumn::Ids(vec![0, 1])));
         let back = TransitionBatch::try_from(pb::TransitionBatch::from(&batch)).unwrap();
         assert_eq!(back, batch);
+    }
+
+    /// prost and [`TryFrom`]: the general path that [`decode_packed_batch`] must agree with.
+    fn general(bytes: &[u8]) -> Option<TransitionBatch> {
+        use prost::Message;
+        TransitionBatch::try_from(pb::TransitionBatch::decode(bytes).ok()?).ok()
+    }
+
+    #[test]
+    fn the_packed_fast_path_decodes_what_prost_decodes() {
+        use prost::Message;
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for case in 0..200 {
+            let n = rng.random_range(0..50usize);
+            // Values of every varint length, and the extremes.
+            let ids = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<u64> {
+                (0..n)
+                    .map(|_| match rng.random_range(0..4) {
+                        0 => rng.random_range(0..128),
+                        1 => u64::MAX,
+                        _ => rng.random::<u64>() >> rng.random_range(0..64),
+                    })
+                    .collect()
+            };
+            let message = pb::TransitionBatch {
+                t: if case % 3 == 0 {
+                    ids(&mut rng)
+                } else {
+                    Vec::new()
+                },
+                s: ids(&mut rng),
+                a_ids: if case % 5 == 0 {
+                    Vec::new()
+                } else {
+                    ids(&mut rng)
+                },
+                r: (0..n).map(|_| rng.random_range(-1e6..1e6)).collect(),
+                s_next: ids(&mut rng),
+                key: if case % 2 == 0 {
+                    ids(&mut rng)
+                } else {
+                    Vec::new()
+                },
+                ..Default::default()
+            };
+            let bytes = message.encode_to_vec();
+            let fast = decode_packed_batch(&bytes).expect("packed columns only");
+            assert_eq!(Some(&fast), general(&bytes).as_ref(), "case {case}");
+            // A column in two pieces is concatenated, as prost does.
+            let mut twice = bytes.clone();
+            twice.extend_from_slice(
+                &pb::TransitionBatch {
+                    s: vec![5, 300],
+                    ..Default::default()
+                }
+                .encode_to_vec(),
+            );
+            assert_eq!(decode_packed_batch(&twice), general(&twice), "case {case}");
+            // Every truncation is either refused by both or read alike.
+            let cut = rng.random_range(0..=bytes.len());
+            if let Some(fast) = decode_packed_batch(&bytes[..cut]) {
+                assert_eq!(Some(fast), general(&bytes[..cut]), "case {case} cut {cut}");
+            }
+        }
+    }
+
+    #[test]
+    fn bodies_beyond_packed_columns_are_left_to_prost() {
+        use prost::Message;
+        let with = |message: pb::TransitionBatch| message.encode_to_vec();
+        for bytes in [
+            with(pb::TransitionBatch {
+                a: vec![pb::Any {}],
+                ..Default::default()
+            }),
+            with(pb::TransitionBatch {
+                phi_next: vec![pb::Row { values: vec![0.5] }],
+                ..Default::default()
+            }),
+            with(pb::TransitionBatch {
+                snapshot: Some(pb::QSnapshot::default()),
+                ..Default::default()
+            }),
+            // `s` unpacked (wire type 0), an unknown field, a double column of 7 bytes, an
+            // eleven-byte varint.
+            vec![0x10, 0x01],
+            vec![0x78, 0x01],
+            vec![0x22, 0x07, 0, 0, 0, 0, 0, 0, 0],
+            vec![
+                0x12, 0x0b, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x01,
+            ],
+            vec![
+                0x12, 0x0a, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x02,
+            ],
+        ] {
+            assert_eq!(decode_packed_batch(&bytes), None, "{bytes:?}");
+        }
+        // The largest varint prost reads is read alike.
+        let max = [
+            0x12, 0x0a, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x01,
+        ];
+        assert_eq!(decode_packed_batch(&max).unwrap().s, Some(vec![u64::MAX]));
+        assert_eq!(decode_packed_batch(&max), general(&max));
+        assert_eq!(decode_packed_batch(&[]), general(&[]));
     }
 
     #[test]
