@@ -1,17 +1,24 @@
 //! The ingest hot path without the socket, for instruction counts under callgrind (issue 10,
 //! "measured limits"): decode a tabular batch body (protobuf or JSON), convert it to the domain
 //! batch, apply it to a session with the default config, and encode the answer, `--batches`
-//! times after `--warmup` batches that fill the windows.
+//! times after `--warmup` batches that fill the windows. Protobuf bodies are decoded as the
+//! server decodes them (the packed fast path, `wire::decode_packed_batch`); `--prost` takes the
+//! general path (prost, then `TryFrom`) instead.
 //!
 //! ```sh
 //! cargo build --release --example ingest_profile
-//! valgrind --tool=callgrind --callgrind-out-file=/tmp/cg.out \
+//! valgrind --tool=callgrind --callgrind-out-file=/tmp/pb-20.out \
 //!     target/release/examples/ingest_profile --protobuf --batches 20
-//! callgrind_annotate /tmp/cg.out | head -40
+//! valgrind --tool=callgrind --callgrind-out-file=/tmp/pb-40.out \
+//!     target/release/examples/ingest_profile --protobuf --batches 40
+//! scripts/callgrind_stages.sh /tmp/pb-20.out /tmp/pb-40.out 4096 20
+//! (cd / && callgrind_annotate /tmp/pb-40.out | head -40)
 //! ```
 //!
 //! Instructions per transition: the difference of the totals of two runs (`--batches 20` and
-//! `--batches 40`) divided by 20 × `--batch`, so start-up and warm-up cancel (docs/performance.md).
+//! `--batches 40`) divided by 20 × `--batch`, so start-up and warm-up cancel; per stage, the same
+//! difference of the inclusive count of the stage's function (`scripts/callgrind_stages.sh`;
+//! the figures and the stages are in docs/capacity.md, "Ingest hot path (callgrind)").
 
 use std::collections::BTreeMap;
 
@@ -42,13 +49,14 @@ fn columns(rows: usize, seed: u64) -> pb::TransitionBatch {
 }
 
 fn main() {
-    let mut protobuf = false;
+    let (mut protobuf, mut prost) = (false, false);
     let (mut batches, mut warmup, mut rows) = (20usize, 8usize, 4096usize);
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut value = || it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
         match flag.as_str() {
             "--protobuf" => protobuf = true,
+            "--prost" => prost = true,
             "--batches" => batches = value().parse().expect("--batches N"),
             "--warmup" => warmup = value().parse().expect("--warmup N"),
             "--batch" => rows = value().parse().expect("--batch N"),
@@ -76,7 +84,12 @@ fn main() {
     let started = std::time::Instant::now();
     for _ in 0..warmup + batches {
         let batch: TransitionBatch = if protobuf {
-            TransitionBatch::try_from(pb::TransitionBatch::decode(&body[..]).unwrap()).unwrap()
+            // As the server decodes it (src/api/ingest.rs); `--prost` for the general path.
+            match htsched::wire::decode_packed_batch(&body).filter(|_| !prost) {
+                Some(batch) => batch,
+                None => TransitionBatch::try_from(pb::TransitionBatch::decode(&body[..]).unwrap())
+                    .unwrap(),
+            }
         } else {
             htsched::json::from_slice(&body).unwrap()
         };
