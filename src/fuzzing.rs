@@ -78,7 +78,9 @@ pub fn ingest(data: &[u8]) -> bool {
     };
     let decode = |body: &[u8]| -> Option<TransitionBatch> {
         if selector & 2 == 0 {
-            crate::json::from_slice(body).ok()
+            crate::json::from_slice::<crate::wire::ingest::TransitionBatch>(body)
+                .ok()
+                .map(TransitionBatch::from)
         } else {
             crate::api::ingest::line_batch(body).ok()
         }

@@ -32,7 +32,7 @@ use crate::online::{
     IngestOutcome, QSnapshot, Schedule, SessionHandle, SnapshotOutcome, TransitionBatch,
 };
 use crate::state::AppState;
-use crate::wire::pb;
+use crate::wire::{ingest as json_wire, pb};
 
 /// Ingest transitions: a columnar JSON batch (validated whole) or an NDJSON stream (per line).
 #[utoipa::path(post, path = "/v1/sessions/{id}/transitions", tag = "sessions",
@@ -40,7 +40,7 @@ use crate::wire::pb;
     request_body(
         description = "`application/json`: one columnar batch `{t?, s, a, r, s_next}` (tabular) or `{t?, key?|state?, a, r, phi_next}` (vector). `application/x-ndjson`: one batch or one transition object per line. `application/x-protobuf`: one `TransitionBatch` of proto/htsched.proto (actions in `a_ids` or `a_vectors`).",
         content(
-            (TransitionBatch = "application/json"),
+            (json_wire::TransitionBatch = "application/json"),
             (String = "application/x-ndjson"),
         )),
     responses(
@@ -62,7 +62,7 @@ pub async fn post_transitions(
     let protobuf_answer = wants_protobuf(request.headers());
     let kind = body_kind(request.headers(), INGEST_BODIES)?;
     let decode_batch: fn(&[u8]) -> Result<TransitionBatch, ApiError> = match kind {
-        BodyKind::Json => |bytes: &[u8]| decode::<TransitionBatch>(bytes),
+        BodyKind::Json => |bytes: &[u8]| Ok(decode::<json_wire::TransitionBatch>(bytes)?.into()),
         BodyKind::Protobuf => |bytes: &[u8]| {
             let message: pb::TransitionBatch = decode_protobuf(bytes)?;
             Ok(TransitionBatch::try_from(message)?)
@@ -344,7 +344,7 @@ async fn apply_line(
 /// the same validation (and name fields as `r[0]`). Both are strict: an object, no key twice.
 pub fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
     if crate::json::top_level_is_array(line, "r") == Some(true) {
-        return decode(line);
+        return Ok(decode::<json_wire::TransitionBatch>(line)?.into());
     }
     let value: Value = decode(line)?;
     let Value::Object(object) = value else {
@@ -366,13 +366,15 @@ pub fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
             }
         })
         .collect();
-    crate::json::from_value(Value::Object(wrapped)).map_err(ApiError::from)
+    let batch: json_wire::TransitionBatch =
+        crate::json::from_value(Value::Object(wrapped)).map_err(ApiError::from)?;
+    Ok(batch.into())
 }
 
 /// Record a Q snapshot: `{t?, q: [[..]]}` (B×A) or `{t?, candidates: [[..]]}` (ragged).
 #[utoipa::path(post, path = "/v1/sessions/{id}/q-snapshots", tag = "sessions",
     params(("id" = String, Path, description = "session id")),
-    request_body(content = QSnapshot, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`, optional `weights` (one per state, ≥ 0); or a protobuf `QSnapshot` as `application/x-protobuf`", content_type = "application/json"),
+    request_body(content = json_wire::QSnapshot, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`, optional `weights` (one per state, ≥ 0); or a protobuf `QSnapshot` as `application/x-protobuf`", content_type = "application/json"),
     responses(
         (status = 200, description = "`{gap, kink, tick, schedule}`: `tick` is where the gap counts; a `SnapshotResponse` in protobuf when `Accept` asks for `application/x-protobuf`", body = SnapshotOutcome),
         (status = 400, description = "malformed JSON or protobuf"),
@@ -408,7 +410,9 @@ pub async fn post_q_snapshot(
             };
             QSnapshot::from(message)
         }
-        _ => decode_off_runtime(bytes).await?,
+        _ => decode_off_runtime::<json_wire::QSnapshot>(bytes)
+            .await?
+            .into(),
     };
     let outcome = handle.q_snapshot(snapshot)?;
     drop(permit);

@@ -7,22 +7,22 @@
 //!
 //! The per-session resources live in sibling modules: [`crate::api::ingest`] (transitions and
 //! Q snapshots) and [`crate::api::schedule`] (schedule, long-poll, Server-Sent Events, history).
-//! Bodies are read and decoded by [`crate::api::extract`], like on every route.
+//! Bodies are read and decoded by [`crate::api::extract`], like on every route, into the wire
+//! types of [`crate::wire::session`], which convert into the core's `CreateSession`.
 
 use axum::extract::{Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use utoipa::ToSchema;
 use utoipa_axum::{router::OpenApiRouter, routes};
 
 use crate::api::auth::Sessions;
 use crate::api::extract::{decode, json_body, Path};
 use crate::api::{ApiError, Json};
-use crate::online::{
-    CreateSession, OnlineError, SessionConfig, SessionConfigInput, SessionSummary,
-};
+use crate::online::{self, OnlineError, SessionConfig, SessionSummary};
 use crate::state::AppState;
+use crate::wire::session::{CreateSession, CreateSessionAt};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -83,23 +83,8 @@ pub async fn create_session(
     request: Request,
 ) -> Result<Response, ApiError> {
     let bytes = json_body(request).await?;
-    let create: CreateSession = decode_create(&bytes)?;
-    create_and_answer(&state, &sessions, create).await
-}
-
-/// The `PUT /v1/sessions/{id}` body: `POST`'s without `id`, which the path carries.
-#[derive(Debug, Default, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct CreateSessionAt {
-    /// Any fields of SPEC §1.1; omitted ones take the defaults.
-    #[serde(default)]
-    pub config: SessionConfigInput,
-    #[serde(default)]
-    pub labels: std::collections::BTreeMap<String, String>,
-    /// Read only to refuse it by name (the id is the path's); not part of the schema.
-    #[serde(default)]
-    #[schema(ignore)]
-    id: Option<serde::de::IgnoredAny>,
+    let body: CreateSession = decode_create(&bytes)?;
+    create_and_answer(&state, &sessions, body.into()).await
 }
 
 /// Create the session named by the path: `{config?, labels?}` → 201 with the same answer as
@@ -123,7 +108,7 @@ pub async fn put_session(
 ) -> Result<Response, ApiError> {
     let bytes = json_body(request).await?;
     let at: CreateSessionAt = decode_create(&bytes)?;
-    if at.id.is_some() {
+    if at.has_id() {
         return Err(ApiError::new(
             StatusCode::BAD_REQUEST,
             "invalid_config",
@@ -134,12 +119,7 @@ pub async fn put_session(
         )
         .with_field("id"));
     }
-    let create = CreateSession {
-        id: Some(id),
-        config: at.config,
-        labels: at.labels,
-    };
-    create_and_answer(&state, &sessions, create).await
+    create_and_answer(&state, &sessions, at.at(id)).await
 }
 
 /// A creation body: empty means every default. A well-formed body of the wrong shape is a bad
@@ -162,7 +142,7 @@ fn decode_create<T: serde::de::DeserializeOwned + Default>(bytes: &[u8]) -> Resu
 async fn create_and_answer(
     state: &AppState,
     sessions: &Sessions,
-    create: CreateSession,
+    create: online::CreateSession,
 ) -> Result<Response, ApiError> {
     let input = create.config.clone();
     let handle = sessions.create(create).map_err(create_error)?;

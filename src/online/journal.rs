@@ -469,6 +469,7 @@ fn replay_on(
 mod tests {
     use super::*;
     use crate::online::store::StoreLimits;
+    use crate::online::ActionColumn;
     use serde_json::json;
 
     fn store() -> Arc<SessionStore> {
@@ -510,7 +511,7 @@ mod tests {
         let body = json!({"id": id, "labels": {"k": "v"},
             "config": {"preset": "tracking", "w1": 60, "w2": 120, "h": 20, "min_samples": 2}});
         store
-            .create(tenant, serde_json::from_value(body).unwrap())
+            .create(tenant, crate::online::store::create_body(body))
             .unwrap()
     }
 
@@ -585,6 +586,46 @@ mod tests {
         assert_eq!(observed(&a2)["history"], observed(&reference)["history"]);
         assert_eq!(observed(&a2)["schedule"], observed(&reference)["schedule"]);
         journal.close();
+    }
+
+    #[test]
+    fn both_logged_action_forms_are_written_as_plain_arrays_and_read_back_as_themselves() {
+        // The format of existing data directories: the `a` column of a logged batch is the bare
+        // array of ids or of action vectors, as it was before the JSON decoder moved to the wire.
+        let ids = vec![0_u64, 3, 70_000];
+        let vectors = vec![vec![0.5, -1.0], vec![2.0, 1e-3]];
+        for (column, plain) in [
+            (ActionColumn::Ids(ids.clone()), cbor(&ids)),
+            (ActionColumn::Vectors(vectors.clone()), cbor(&vectors)),
+            (ActionColumn::Ids(Vec::new()), cbor(&Vec::<u64>::new())),
+        ] {
+            assert_eq!(cbor(&column), plain, "{column:?}");
+            let back: ActionColumn = ciborium::from_reader(plain.as_slice()).unwrap();
+            assert_eq!(back, column);
+        }
+        let batch = TransitionBatch {
+            a: Some(ActionColumn::Vectors(vectors)),
+            r: vec![1.0, 0.0],
+            phi_next: Some(vec![vec![0.1], vec![0.2]]),
+            key: Some(vec![1, 2]),
+            ..Default::default()
+        };
+        let record = encode_ingest(7, 11, &batch);
+        match ciborium::from_reader(record.bytes.as_slice()).unwrap() {
+            RecordIn::Ingest {
+                sid,
+                ts,
+                batch: read,
+            } => {
+                assert_eq!((sid, ts), (7, 11));
+                assert_eq!(read, batch);
+            }
+            _ => panic!("not an ingest record"),
+        }
+    }
+
+    fn cbor<T: Serialize>(value: &T) -> Vec<u8> {
+        encode(value).bytes
     }
 
     #[test]

@@ -47,12 +47,16 @@ pub fn labels_bytes(labels: &BTreeMap<String, String>) -> u64 {
 /// Approximate bytes of one history entry (a schedule object), for `memory_bytes`.
 pub const HISTORY_ENTRY_BYTES: u64 = std::mem::size_of::<HistoryEntry>() as u64;
 
-/// A columnar batch of transitions as sent on the wire (SPEC §1.6). Which columns are required
-/// depends on the session's `features`: `tabular` needs `s`, `a`, `r`, `s_next`; `vector` needs
-/// `r`, `phi_next` and either `key` or `state` (with `state`, `a` too: integer actions, or action
-/// vectors when `action_dim` is configured). `t` is optional everywhere: when omitted,
-/// transitions are numbered consecutively after the session's current step.
-#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq, ToSchema)]
+/// A columnar batch of transitions (SPEC §1.6), as the HTTP layer hands it over (it decodes
+/// `crate::wire::ingest::TransitionBatch` or the protobuf message and converts). Which columns
+/// are required depends on the session's `features`: `tabular` needs `s`, `a`, `r`, `s_next`;
+/// `vector` needs `r`, `phi_next` and either `key` or `state` (with `state`, `a` too: integer
+/// actions, or action vectors when `action_dim` is configured). `t` is optional everywhere: when
+/// omitted, transitions are numbered consecutively after the session's current step.
+///
+/// The serde derives are the journal's CBOR encoding (`online::journal`), not an HTTP body:
+/// changing a field's name or attributes changes the format of existing data directories.
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TransitionBatch {
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -61,11 +65,9 @@ pub struct TransitionBatch {
     pub s: Option<Vec<u64>>,
     /// Integer actions, or (vector sessions with continuous actions) action vectors.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(value_type = Option<Vec<Object>>)]
     pub a: Option<ActionColumn>,
     /// Rewards: the one column every batch needs (the others depend on the features).
     #[serde(default)]
-    #[schema(required = true)]
     pub r: Vec<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub s_next: Option<Vec<u64>>,
@@ -82,10 +84,16 @@ pub struct TransitionBatch {
     pub snapshot: Option<QSnapshot>,
 }
 
-/// The `a` column as decoded: integer ids or action vectors straight into typed vectors (a
-/// `serde_json::Value` per id would cost 32 bytes for a 2-byte token), and anything else kept
-/// as JSON values so that validation can name the element at fault (`a[3]`).
-#[derive(Clone, Debug, PartialEq)]
+/// The `a` column: integer ids or action vectors, or (from JSON) anything else, kept as JSON
+/// values so that validation, which knows what the session takes, can name the element at
+/// fault (`a[3]`). The JSON decoder that sorts elements into these forms is the wire's
+/// (`crate::wire::ingest::Actions`).
+///
+/// Serde (the journal's CBOR): every form is written as its bare contents, so `Ids` and
+/// `Vectors` are plain arrays, and read back in the order of the variants. Only accepted batches
+/// are logged, and validation accepts only `Ids` and `Vectors`, which read back as themselves.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
 pub enum ActionColumn {
     Ids(Vec<u64>),
     Vectors(Vec<Vec<f64>>),
@@ -109,149 +117,10 @@ impl ActionColumn {
     }
 }
 
-impl From<serde_json::Value> for ActionColumn {
-    fn from(value: serde_json::Value) -> Self {
-        ActionColumn::deserialize(value).expect("every JSON value is an action column")
-    }
-}
-
-impl Serialize for ActionColumn {
-    fn serialize<S: serde::Serializer>(
-        &self,
-        serializer: S,
-    ) -> std::result::Result<S::Ok, S::Error> {
-        match self {
-            ActionColumn::Ids(ids) => ids.serialize(serializer),
-            ActionColumn::Vectors(rows) => rows.serialize(serializer),
-            ActionColumn::Values(values) => values.serialize(serializer),
-            ActionColumn::NotArray(value) => value.serialize(serializer),
-        }
-    }
-}
-
-impl<'de> Deserialize<'de> for ActionColumn {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
-        use serde::de::{MapAccess, SeqAccess, Visitor};
-        use serde_json::Value;
-
-        /// One element: an id, a row of numbers, or another value.
-        enum Item {
-            Id(u64),
-            Row(Vec<f64>),
-            Other(Value),
-        }
-
-        impl<'de> Deserialize<'de> for Item {
-            fn deserialize<D: serde::Deserializer<'de>>(
-                d: D,
-            ) -> std::result::Result<Self, D::Error> {
-                let value = Value::deserialize(d)?;
-                Ok(match value {
-                    Value::Number(ref n) if n.is_u64() => Item::Id(n.as_u64().unwrap_or(0)),
-                    Value::Array(ref xs) if xs.iter().all(Value::is_number) => {
-                        Item::Row(xs.iter().filter_map(Value::as_f64).collect())
-                    }
-                    other => Item::Other(other),
-                })
-            }
-        }
-
-        struct ColumnVisitor;
-
-        impl<'de> Visitor<'de> for ColumnVisitor {
-            type Value = ActionColumn;
-
-            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-                f.write_str("an array of actions")
-            }
-
-            fn visit_seq<A: SeqAccess<'de>>(
-                self,
-                mut seq: A,
-            ) -> std::result::Result<ActionColumn, A::Error> {
-                let mut column = ActionColumn::Ids(Vec::new());
-                while let Some(item) = seq.next_element::<Item>()? {
-                    column = match (column, item) {
-                        (ActionColumn::Ids(mut ids), Item::Id(id)) => {
-                            ids.push(id);
-                            ActionColumn::Ids(ids)
-                        }
-                        (ActionColumn::Ids(ids), Item::Row(row)) if ids.is_empty() => {
-                            ActionColumn::Vectors(vec![row])
-                        }
-                        (ActionColumn::Vectors(mut rows), Item::Row(row)) => {
-                            rows.push(row);
-                            ActionColumn::Vectors(rows)
-                        }
-                        (column, item) => {
-                            let mut values = column.to_values().unwrap_or_default();
-                            values.push(match item {
-                                Item::Id(id) => id.into(),
-                                Item::Row(row) => row.into(),
-                                Item::Other(value) => value,
-                            });
-                            ActionColumn::Values(values)
-                        }
-                    };
-                }
-                Ok(column)
-            }
-
-            fn visit_map<A: MapAccess<'de>>(
-                self,
-                map: A,
-            ) -> std::result::Result<ActionColumn, A::Error> {
-                let value = Value::deserialize(serde::de::value::MapAccessDeserializer::new(map))?;
-                Ok(ActionColumn::NotArray(value))
-            }
-
-            fn visit_bool<E: serde::de::Error>(
-                self,
-                v: bool,
-            ) -> std::result::Result<ActionColumn, E> {
-                Ok(ActionColumn::NotArray(v.into()))
-            }
-
-            fn visit_i64<E: serde::de::Error>(
-                self,
-                v: i64,
-            ) -> std::result::Result<ActionColumn, E> {
-                Ok(ActionColumn::NotArray(v.into()))
-            }
-
-            fn visit_u64<E: serde::de::Error>(
-                self,
-                v: u64,
-            ) -> std::result::Result<ActionColumn, E> {
-                Ok(ActionColumn::NotArray(v.into()))
-            }
-
-            fn visit_f64<E: serde::de::Error>(
-                self,
-                v: f64,
-            ) -> std::result::Result<ActionColumn, E> {
-                Ok(ActionColumn::NotArray(v.into()))
-            }
-
-            fn visit_str<E: serde::de::Error>(
-                self,
-                v: &str,
-            ) -> std::result::Result<ActionColumn, E> {
-                Ok(ActionColumn::NotArray(v.into()))
-            }
-
-            fn visit_unit<E: serde::de::Error>(self) -> std::result::Result<ActionColumn, E> {
-                Ok(ActionColumn::NotArray(Value::Null))
-            }
-        }
-
-        d.deserialize_any(ColumnVisitor)
-    }
-}
-
 /// A Q-value snapshot (SPEC §1.3, §1.6): a B×A matrix `q` for discrete actions, or per state the
-/// values of a few candidate actions (`candidates`, ragged allowed). Exactly one is given.
-#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq, ToSchema)]
+/// values of a few candidate actions (`candidates`, ragged allowed). Exactly one is given. Its
+/// serde derives are the journal's, as [`TransitionBatch`]'s.
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct QSnapshot {
     #[serde(default, skip_serializing_if = "Option::is_none")]

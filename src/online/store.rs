@@ -16,9 +16,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock, RwLock};
 
-use serde::Deserialize;
 use tokio::sync::watch;
-use utoipa::ToSchema;
 
 use crate::durability::Lsn;
 use crate::online::journal::{self, Journal};
@@ -49,15 +47,38 @@ pub struct StoreLimits {
 pub const DEFAULT_MAX_LABELS: usize = 64;
 pub const DEFAULT_MAX_LABEL_BYTES: usize = 1024;
 
-/// `POST /v1/sessions` body.
-#[derive(Clone, Debug, Default, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+/// What a session is created from: an id (a fresh uuid when `None`), the partial config and the
+/// labels. The HTTP bodies that carry it are `crate::wire::session`'s.
+#[derive(Clone, Debug, Default)]
 pub struct CreateSession {
     pub id: Option<String>,
-    #[serde(default)]
     pub config: SessionConfigInput,
-    #[serde(default)]
     pub labels: BTreeMap<String, String>,
+}
+
+/// A [`CreateSession`] from the JSON object `{id?, config?, labels?}` (the core's own tests).
+#[cfg(test)]
+pub(crate) fn create_body(body: serde_json::Value) -> CreateSession {
+    let object = body.as_object().expect("an object");
+    assert!(
+        object
+            .keys()
+            .all(|k| ["id", "config", "labels"].contains(&k.as_str())),
+        "{body}"
+    );
+    CreateSession {
+        id: object
+            .get("id")
+            .map(|id| id.as_str().expect("a string id").to_owned()),
+        config: object
+            .get("config")
+            .map(|c| serde_json::from_value(c.clone()).expect("a config"))
+            .unwrap_or_default(),
+        labels: object
+            .get("labels")
+            .map(|l| serde_json::from_value(l.clone()).expect("labels"))
+            .unwrap_or_default(),
+    }
 }
 
 /// Longest accepted session id; ids are also limited to `[A-Za-z0-9._-]` so they are safe in
@@ -601,7 +622,7 @@ mod tests {
     }
 
     fn create(store: &SessionStore, body: serde_json::Value) -> Result<Arc<SessionHandle>> {
-        store.create("", serde_json::from_value(body).expect("create body"))
+        store.create("", create_body(body))
     }
 
     fn batch(n: usize) -> TransitionBatch {
@@ -715,7 +736,7 @@ mod tests {
         let store = store(3);
         let a = store.namespace("team-a");
         let b = store.namespace("team-b");
-        let body = |id: &str| serde_json::from_value(json!({"id": id})).unwrap();
+        let body = |id: &str| create_body(json!({"id": id}));
         a.create(body("run-1")).unwrap();
         // the same id in another namespace is another session
         b.create(body("run-1")).unwrap();
@@ -779,7 +800,7 @@ mod tests {
     fn idle_sessions_expire_and_active_ones_stay() {
         let store = store(10);
         let a = store.namespace("team-a");
-        let body = |id: &str| serde_json::from_value(json!({"id": id})).unwrap();
+        let body = |id: &str| create_body(json!({"id": id}));
         let old = a.create(body("old")).unwrap();
         a.create(body("fresh")).unwrap();
         store.namespace("").create(body("other")).unwrap();

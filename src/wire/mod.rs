@@ -14,6 +14,9 @@ use crate::online::{
     TransitionBatch,
 };
 
+pub mod ingest;
+pub mod session;
+
 /// The prost messages compiled from `proto/htsched.proto` by `build.rs`.
 pub mod pb {
     #![allow(clippy::all, clippy::pedantic, missing_docs)]
