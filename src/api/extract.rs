@@ -22,6 +22,7 @@ use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::de::DeserializeOwned;
 
+use crate::api::tenant_share::TenantShares;
 use crate::api::ApiError;
 use crate::wire::PROTOBUF;
 
@@ -252,14 +253,21 @@ pub async fn run_blocking<T: Send + 'static>(
         .map_err(ApiError::internal)?
 }
 
-/// [`decode`], on the blocking pool when the body is large.
-pub async fn decode_off_runtime<T: DeserializeOwned + Send + 'static>(
-    bytes: Bytes,
+/// Run `work`, the CPU work of an ingest request whose body (or NDJSON line) is `body_len`
+/// bytes, under one of `tenant`'s permits (`api::tenant_share`): on the blocking pool above
+/// [`BLOCKING_THRESHOLD_BYTES`], inline below it. The permit is released when the work ends,
+/// failed or not, and never held while the caller then waits for durability.
+pub async fn run_for_tenant<T: Send + 'static>(
+    shares: &TenantShares,
+    tenant: &str,
+    body_len: usize,
+    work: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
 ) -> Result<T, ApiError> {
-    if bytes.len() > BLOCKING_THRESHOLD_BYTES {
-        run_blocking(move || decode(&bytes)).await
+    let _permit = shares.acquire(tenant).await;
+    if body_len > BLOCKING_THRESHOLD_BYTES {
+        run_blocking(work).await
     } else {
-        decode(&bytes)
+        work()
     }
 }
 

@@ -24,8 +24,8 @@ use serde_json::Value;
 use crate::api::auth::Sessions;
 use crate::api::error::error_response;
 use crate::api::extract::{
-    body_kind, decode, decode_off_runtime, decode_protobuf, read_body, run_blocking,
-    wants_protobuf, Accepts, BodyKind, Path, Protobuf, BLOCKING_THRESHOLD_BYTES,
+    body_kind, decode, decode_protobuf, read_body, run_for_tenant, wants_protobuf, Accepts,
+    BodyKind, Path, Protobuf,
 };
 use crate::api::{ApiError, Json};
 use crate::online::{
@@ -73,14 +73,16 @@ pub async fn post_transitions(
     };
     let bytes = read_body(request).await?;
     // The CPU work under the tenant's share of the cores (authentication on).
-    let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
-    let outcome = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
+    let outcome = {
         let handle = handle.clone();
-        run_blocking(move || Ok(handle.ingest(decode_batch(&bytes)?)?)).await?
-    } else {
-        handle.ingest(decode_batch(&bytes)?)?
+        run_for_tenant(
+            &state.tenant_shares,
+            sessions.tenant.name(),
+            bytes.len(),
+            move || Ok(handle.ingest(decode_batch(&bytes)?)?),
+        )
+        .await?
     };
-    drop(permit);
     record(&state, &sessions, &id, &outcome);
     // Acknowledged only once durable (per `storage.fsync`, with a data directory).
     handle.durable(outcome.lsn).await?;
@@ -319,15 +321,16 @@ async fn apply_line(
     if line.iter().all(u8::is_ascii_whitespace) {
         return Ok(());
     }
-    let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
-    let outcome = if line.len() > BLOCKING_THRESHOLD_BYTES {
-        let handle = handle.clone();
-        let line = line.to_vec();
-        run_blocking(move || Ok(handle.ingest(line_batch(&line)?)?)).await?
-    } else {
-        handle.ingest(line_batch(line)?)?
+    let outcome = {
+        let (handle, line) = (handle.clone(), line.to_vec());
+        run_for_tenant(
+            &state.tenant_shares,
+            sessions.tenant.name(),
+            line.len(),
+            move || Ok(handle.ingest(line_batch(&line)?)?),
+        )
+        .await?
     };
-    drop(permit);
     record(state, sessions, handle.id(), &outcome);
     progress.accepted += outcome.accepted;
     progress.ticks += outcome.ticks;
@@ -399,23 +402,25 @@ pub async fn post_q_snapshot(
         },
     )?;
     let bytes = read_body(request).await?;
-    let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
-    let snapshot: QSnapshot = match kind {
-        BodyKind::Protobuf => {
-            let decode = |bytes: &[u8]| decode_protobuf::<pb::QSnapshot>(bytes);
-            let message = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
-                run_blocking(move || decode(&bytes)).await?
-            } else {
-                decode(&bytes)?
-            };
-            QSnapshot::from(message)
-        }
-        _ => decode_off_runtime::<json_wire::QSnapshot>(bytes)
-            .await?
-            .into(),
+    // Decoding and the gap under the tenant's share, off the runtime for a large snapshot.
+    let outcome = {
+        let handle = handle.clone();
+        run_for_tenant(
+            &state.tenant_shares,
+            sessions.tenant.name(),
+            bytes.len(),
+            move || {
+                let snapshot = match kind {
+                    BodyKind::Protobuf => {
+                        QSnapshot::from(decode_protobuf::<pb::QSnapshot>(&bytes)?)
+                    }
+                    _ => decode::<json_wire::QSnapshot>(&bytes)?.into(),
+                };
+                Ok(handle.q_snapshot(snapshot)?)
+            },
+        )
+        .await?
     };
-    let outcome = handle.q_snapshot(snapshot)?;
-    drop(permit);
     handle.durable(outcome.lsn).await?;
     let series = sessions.series(&id);
     state.metrics.record_schedule(&series, &outcome.schedule);
