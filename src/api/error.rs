@@ -1,6 +1,6 @@
 //! The one place where domain errors become HTTP responses.
 
-use axum::extract::rejection::{BytesRejection, PathRejection, QueryRejection};
+use axum::extract::rejection::{BytesRejection, PathRejection};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
@@ -200,13 +200,6 @@ impl From<PathRejection> for ApiError {
             status => status,
         };
         ApiError::new(status, "bad_path", rejection.body_text()).with_field("path")
-    }
-}
-
-impl From<QueryRejection> for ApiError {
-    fn from(rejection: QueryRejection) -> Self {
-        ApiError::new(StatusCode::BAD_REQUEST, "bad_query", rejection.body_text())
-            .with_field("query")
     }
 }
 

@@ -11,7 +11,9 @@
 //! - not JSON (syntax, `NaN`, trailing characters): 400 `malformed_json`;
 //! - a number outside the f64 range (`1e400`): 422 `invalid_input`;
 //! - JSON of the wrong shape (a wrong type, an array where an object is expected, a duplicate
-//!   key, an unknown field): 422 `invalid_json`, with `field` the JSON path.
+//!   key, an unknown field): 422 `invalid_json`, with `field` the JSON path;
+//! - a query string that does not decode (an integer parameter that is not a whole number or is
+//!   past `int64`, a parameter given twice): 400 `bad_query`, with `field` the parameter.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -41,10 +43,59 @@ impl<T: serde::Serialize> IntoResponse for Json<T> {
 #[from_request(via(axum::extract::Path), rejection(ApiError))]
 pub struct Path<T>(pub T);
 
-/// axum's `Query`, rejected in our error body (400 `bad_query`).
-#[derive(FromRequestParts)]
-#[from_request(via(axum::extract::Query), rejection(ApiError))]
+/// The query string decoded as `T` (as axum's `Query` does it), refused in our error body: 400
+/// `bad_query` with `field` the parameter at fault (`query` when the string as a whole is). Every
+/// integer parameter is an [`Int64`], so a value that is not a whole number, or is past the
+/// `int64` the document gives, is refused here alike on every route, never in a handler.
 pub struct Query<T>(pub T);
+
+impl<T: DeserializeOwned, S: Send + Sync> FromRequestParts<S> for Query<T> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        _state: &S,
+    ) -> Result<Self, ApiError> {
+        let query = parts.uri.query().unwrap_or_default();
+        let deserializer =
+            serde_urlencoded::Deserializer::new(form_urlencoded::parse(query.as_bytes()));
+        serde_path_to_error::deserialize(deserializer)
+            .map(Query)
+            .map_err(|error| {
+                let path = error.path().to_string();
+                let field = if path == "." {
+                    "query".to_owned()
+                } else {
+                    path
+                };
+                ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    "bad_query",
+                    format!("Failed to deserialize query string: {error}"),
+                )
+                .with_field(field)
+            })
+    }
+}
+
+/// A query integer: a whole number from 0 to `i64::MAX`, the `int64` of the OpenAPI document
+/// (declare the field `#[param(value_type = u64)]`). A larger one is refused by name rather than
+/// read (Schemathesis found one past `i64::MAX` accepted).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub struct Int64(pub u64);
+
+impl<'de> serde::Deserialize<'de> for Int64 {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let value = u64::deserialize(d)?;
+        if value > i64::MAX as u64 {
+            return Err(serde::de::Error::custom(format_args!(
+                "must be at most {} (int64), got {value}",
+                i64::MAX
+            )));
+        }
+        Ok(Int64(value))
+    }
+}
 
 /// The content types a body may declare; anything else is a 415.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -328,5 +379,58 @@ impl http_body::Body for WatchedBody {
 
     fn size_hint(&self) -> http_body::SizeHint {
         self.inner.size_hint()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, serde::Deserialize)]
+    struct Params {
+        #[serde(default)]
+        since: Option<Int64>,
+        #[serde(default)]
+        flag: bool,
+    }
+
+    async fn query(uri: &str) -> Result<Params, ApiError> {
+        let request = axum::http::Request::builder().uri(uri).body(()).unwrap();
+        let (mut parts, ()) = request.into_parts();
+        Query::<Params>::from_request_parts(&mut parts, &())
+            .await
+            .map(|Query(params)| params)
+    }
+
+    #[tokio::test]
+    async fn an_integer_parameter_is_bounded_to_int64_and_refused_by_name() {
+        let params = query("/x?since=9223372036854775807&flag=true")
+            .await
+            .unwrap();
+        assert_eq!(params.since, Some(Int64(i64::MAX as u64)));
+        assert!(params.flag);
+        assert_eq!(query("/x").await.unwrap().since, None);
+        for value in [
+            "9223372036854775808",
+            "-1",
+            "1.5",
+            "ten",
+            "99999999999999999999",
+        ] {
+            let error = query(&format!("/x?since={value}")).await.unwrap_err();
+            assert_eq!(error.status, StatusCode::BAD_REQUEST, "{value}");
+            assert_eq!(error.code, "bad_query", "{value}");
+            assert_eq!(
+                error.field.as_deref(),
+                Some("since"),
+                "{value}: {}",
+                error.message
+            );
+        }
+        let error = query("/x?since=1&since=2").await.unwrap_err();
+        assert_eq!(
+            (error.code, error.field.as_deref()),
+            ("bad_query", Some("query"))
+        );
     }
 }

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
 use crate::api::auth::Sessions;
-use crate::api::extract::{Path, Query};
+use crate::api::extract::{Int64, Path, Query};
 use crate::api::{ApiError, Json};
 use crate::online::{HistoryEntry, Schedule};
 use crate::state::AppState;
@@ -30,10 +30,12 @@ const LIVENESS_CHECK: Duration = Duration::from_millis(500);
 #[into_params(parameter_in = Query)]
 pub struct ScheduleQuery {
     /// Answer only once the schedule's `version` is greater than this (or at the timeout).
-    pub after_version: Option<u64>,
+    #[param(value_type = Option<u64>)]
+    pub after_version: Option<Int64>,
     /// How long to wait, in ms; capped at `server.max_long_poll_ms`. Default with
     /// `after_version`: the cap.
-    pub wait_ms: Option<u64>,
+    #[param(value_type = Option<u64>)]
+    pub wait_ms: Option<Int64>,
 }
 
 /// The current schedule; with `after_version=N` wait until a version > N exists or `wait_ms`
@@ -52,8 +54,8 @@ pub async fn get_schedule(
     Query(query): Query<ScheduleQuery>,
 ) -> Result<Json<Schedule>, ApiError> {
     let handle = sessions.get(&id)?;
-    let after_version = int64_query("after_version", query.after_version)?;
-    let wait_ms = int64_query("wait_ms", query.wait_ms)?;
+    let after_version = query.after_version.map(|v| v.0);
+    let wait_ms = query.wait_ms.map(|v| v.0);
     let Some(after) = after_version else {
         return Ok(Json(handle.schedule()));
     };
@@ -178,20 +180,6 @@ fn schedule_event(schedule: &Schedule) -> Event {
         .event("schedule")
         .id(schedule.version.to_string())
         .data(data)
-}
-
-/// The document gives query integers as `int64`, so a value past `i64::MAX` is refused by name
-/// rather than read (Schemathesis found it accepted).
-fn int64_query(name: &str, value: Option<u64>) -> Result<Option<u64>, ApiError> {
-    match value {
-        Some(v) if v > i64::MAX as u64 => Err(ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "bad_query",
-            format!("`{name}` must be at most {} (int64), got {v}", i64::MAX),
-        )
-        .with_field(name)),
-        value => Ok(value),
-    }
 }
 
 #[derive(Debug, Deserialize, IntoParams)]

@@ -289,15 +289,19 @@ async fn the_routers_own_answers_are_in_the_error_shape() {
     let body: Value = response.json().await.expect("a JSON answer");
     assert_eq!(status, 400, "{body}");
     assert_eq!(error_of(&body)["code"], "bad_query", "{body}");
-    // Query integers are int64 in the document: one past i64::MAX is refused by name.
+    // Query integers are int64 in the document: one past i64::MAX, or a value that is not a
+    // whole number, is refused by name with the same code.
     with_session(&app, "q").await;
     for name in ["after_version", "wait_ms"] {
-        let path = format!("/v1/sessions/q/schedule?{name}=9223372036854775808");
-        let response = app.client.get(app.url(&path)).send().await.unwrap();
-        let status = response.status();
-        let body: Value = response.json().await.expect("a JSON answer");
-        assert_eq!(status, 400, "{name}: {body}");
-        assert_eq!(error_of(&body)["field"], name, "{body}");
+        for value in ["9223372036854775808", "-1", "soon"] {
+            let path = format!("/v1/sessions/q/schedule?{name}={value}");
+            let response = app.client.get(app.url(&path)).send().await.unwrap();
+            let status = response.status();
+            let body: Value = response.json().await.expect("a JSON answer");
+            assert_eq!(status, 400, "{name}={value}: {body}");
+            assert_eq!(error_of(&body)["code"], "bad_query", "{body}");
+            assert_eq!(error_of(&body)["field"], name, "{body}");
+        }
     }
     let path = "/v1/sessions/q/schedule?after_version=9223372036854775807&wait_ms=1";
     let response = app.client.get(app.url(path)).send().await.unwrap();
