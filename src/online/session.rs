@@ -117,6 +117,14 @@ impl ActionColumn {
     }
 }
 
+impl From<serde_json::Value> for ActionColumn {
+    /// The column as the untagged serde form reads a value (ids, vectors, other values, not an
+    /// array); every JSON value is one of them.
+    fn from(value: serde_json::Value) -> Self {
+        ActionColumn::deserialize(value).expect("every JSON value is an action column")
+    }
+}
+
 /// A Q-value snapshot (SPEC §1.3, §1.6): a B×A matrix `q` for discrete actions, or per state the
 /// values of a few candidate actions (`candidates`, ragged allowed). Exactly one is given. Its
 /// serde derives are the journal's, as [`TransitionBatch`]'s.
