@@ -150,6 +150,21 @@ struct ImageIn {
 
 const FORMAT: u32 = 1;
 
+/// The snapshot image of one session, encoded under the session's lock (the image and its
+/// `last_lsn` must agree). This is the one part of a snapshot that a request to the same session
+/// waits for: docs/durability.md has its cost, measured by `examples/snapshot_lock.rs`.
+pub fn encode_image(handle: &SessionHandle, tenant: &str) -> Vec<u8> {
+    handle.with_session(|session| {
+        encode(&ImageOut {
+            sid: handle.sid(),
+            tenant,
+            last_lsn: handle.last_lsn(),
+            session,
+        })
+        .bytes
+    })
+}
+
 /// How the journal is kept (`[storage]`).
 #[derive(Clone, Debug)]
 pub struct JournalOptions {
@@ -374,16 +389,7 @@ impl Journal {
             .bytes,
         )?;
         for (tenant, handle) in store.handles() {
-            let bytes = handle.with_session(|session| {
-                encode(&ImageOut {
-                    sid: handle.sid(),
-                    tenant: &tenant,
-                    last_lsn: handle.last_lsn(),
-                    session,
-                })
-                .bytes
-            });
-            writer.push(&bytes)?;
+            writer.push(&encode_image(&handle, &tenant))?;
         }
         let bytes = writer.finish()?;
         durability::remove_segments_before(&self.dir.join("wal"), base)?;
