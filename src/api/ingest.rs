@@ -24,15 +24,15 @@ use serde_json::Value;
 use crate::api::auth::Sessions;
 use crate::api::error::error_response;
 use crate::api::extract::{
-    body_kind, decode, decode_off_runtime, decode_protobuf, read_body, run_blocking,
-    wants_protobuf, Accepts, BodyKind, Path, Protobuf, BLOCKING_THRESHOLD_BYTES,
+    body_kind, decode, decode_protobuf, read_body, run_for_tenant, wants_protobuf, Accepts,
+    BodyKind, Path, Protobuf,
 };
 use crate::api::{ApiError, Json};
 use crate::online::{
     IngestOutcome, QSnapshot, Schedule, SessionHandle, SnapshotOutcome, TransitionBatch,
 };
 use crate::state::AppState;
-use crate::wire::{self, pb};
+use crate::wire::{self, ingest as json_wire, pb};
 
 /// Ingest transitions: a columnar JSON batch (validated whole) or an NDJSON stream (per line).
 #[utoipa::path(post, path = "/v1/sessions/{id}/transitions", tag = "sessions",
@@ -40,7 +40,7 @@ use crate::wire::{self, pb};
     request_body(
         description = "`application/json`: one columnar batch `{t?, s, a, r, s_next}` (tabular) or `{t?, key?|state?, a, r, phi_next}` (vector). `application/x-ndjson`: one batch or one transition object per line. `application/x-protobuf`: one `TransitionBatch` of proto/htsched.proto (actions in `a_ids` or `a_vectors`).",
         content(
-            (TransitionBatch = "application/json"),
+            (json_wire::TransitionBatch = "application/json"),
             (String = "application/x-ndjson"),
         )),
     responses(
@@ -62,7 +62,7 @@ pub async fn post_transitions(
     let protobuf_answer = wants_protobuf(request.headers());
     let kind = body_kind(request.headers(), INGEST_BODIES)?;
     let decode_batch: fn(&[u8]) -> Result<TransitionBatch, ApiError> = match kind {
-        BodyKind::Json => |bytes: &[u8]| decode::<TransitionBatch>(bytes),
+        BodyKind::Json => |bytes: &[u8]| Ok(decode::<json_wire::TransitionBatch>(bytes)?.into()),
         // Packed numeric columns straight into the domain batch; prost for everything else.
         BodyKind::Protobuf => |bytes: &[u8]| match wire::decode_packed_batch(bytes) {
             Some(batch) => Ok(batch),
@@ -77,14 +77,16 @@ pub async fn post_transitions(
     };
     let bytes = read_body(request).await?;
     // The CPU work under the tenant's share of the cores (authentication on).
-    let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
-    let outcome = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
+    let outcome = {
         let handle = handle.clone();
-        run_blocking(move || Ok(handle.ingest(decode_batch(&bytes)?)?)).await?
-    } else {
-        handle.ingest(decode_batch(&bytes)?)?
+        run_for_tenant(
+            &state.tenant_shares,
+            sessions.tenant.name(),
+            bytes.len(),
+            move || Ok(handle.ingest(decode_batch(&bytes)?)?),
+        )
+        .await?
     };
-    drop(permit);
     record(&state, &sessions, &id, &outcome);
     // Acknowledged only once durable (per `storage.fsync`, with a data directory).
     handle.durable(outcome.lsn).await?;
@@ -323,15 +325,16 @@ async fn apply_line(
     if line.iter().all(u8::is_ascii_whitespace) {
         return Ok(());
     }
-    let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
-    let outcome = if line.len() > BLOCKING_THRESHOLD_BYTES {
-        let handle = handle.clone();
-        let line = line.to_vec();
-        run_blocking(move || Ok(handle.ingest(line_batch(&line)?)?)).await?
-    } else {
-        handle.ingest(line_batch(line)?)?
+    let outcome = {
+        let (handle, line) = (handle.clone(), line.to_vec());
+        run_for_tenant(
+            &state.tenant_shares,
+            sessions.tenant.name(),
+            line.len(),
+            move || Ok(handle.ingest(line_batch(&line)?)?),
+        )
+        .await?
     };
-    drop(permit);
     record(state, sessions, handle.id(), &outcome);
     progress.accepted += outcome.accepted;
     progress.ticks += outcome.ticks;
@@ -348,7 +351,7 @@ async fn apply_line(
 /// the same validation (and name fields as `r[0]`). Both are strict: an object, no key twice.
 pub fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
     if crate::json::top_level_is_array(line, "r") == Some(true) {
-        return decode(line);
+        return Ok(decode::<json_wire::TransitionBatch>(line)?.into());
     }
     let value: Value = decode(line)?;
     let Value::Object(object) = value else {
@@ -370,13 +373,15 @@ pub fn line_batch(line: &[u8]) -> Result<TransitionBatch, ApiError> {
             }
         })
         .collect();
-    crate::json::from_value(Value::Object(wrapped)).map_err(ApiError::from)
+    let batch: json_wire::TransitionBatch =
+        crate::json::from_value(Value::Object(wrapped)).map_err(ApiError::from)?;
+    Ok(batch.into())
 }
 
 /// Record a Q snapshot: `{t?, q: [[..]]}` (B×A) or `{t?, candidates: [[..]]}` (ragged).
 #[utoipa::path(post, path = "/v1/sessions/{id}/q-snapshots", tag = "sessions",
     params(("id" = String, Path, description = "session id")),
-    request_body(content = QSnapshot, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`, optional `weights` (one per state, ≥ 0); or a protobuf `QSnapshot` as `application/x-protobuf`", content_type = "application/json"),
+    request_body(content = json_wire::QSnapshot, description = "`{t?, q: [[..]]}` or `{t?, candidates: [[..]]}`, optional `weights` (one per state, ≥ 0); or a protobuf `QSnapshot` as `application/x-protobuf`", content_type = "application/json"),
     responses(
         (status = 200, description = "`{gap, kink, tick, schedule}`: `tick` is where the gap counts; a `SnapshotResponse` in protobuf when `Accept` asks for `application/x-protobuf`", body = SnapshotOutcome),
         (status = 400, description = "malformed JSON or protobuf"),
@@ -401,21 +406,25 @@ pub async fn post_q_snapshot(
         },
     )?;
     let bytes = read_body(request).await?;
-    let permit = state.tenant_shares.acquire(sessions.tenant.name()).await;
-    let snapshot: QSnapshot = match kind {
-        BodyKind::Protobuf => {
-            let decode = |bytes: &[u8]| decode_protobuf::<pb::QSnapshot>(bytes);
-            let message = if bytes.len() > BLOCKING_THRESHOLD_BYTES {
-                run_blocking(move || decode(&bytes)).await?
-            } else {
-                decode(&bytes)?
-            };
-            QSnapshot::from(message)
-        }
-        _ => decode_off_runtime(bytes).await?,
+    // Decoding and the gap under the tenant's share, off the runtime for a large snapshot.
+    let outcome = {
+        let handle = handle.clone();
+        run_for_tenant(
+            &state.tenant_shares,
+            sessions.tenant.name(),
+            bytes.len(),
+            move || {
+                let snapshot = match kind {
+                    BodyKind::Protobuf => {
+                        QSnapshot::from(decode_protobuf::<pb::QSnapshot>(&bytes)?)
+                    }
+                    _ => decode::<json_wire::QSnapshot>(&bytes)?.into(),
+                };
+                Ok(handle.q_snapshot(snapshot)?)
+            },
+        )
+        .await?
     };
-    let outcome = handle.q_snapshot(snapshot)?;
-    drop(permit);
     handle.durable(outcome.lsn).await?;
     let series = sessions.series(&id);
     state.metrics.record_schedule(&series, &outcome.schedule);

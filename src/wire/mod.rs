@@ -5,14 +5,18 @@
 //! everything else, lengths, ranges, finiteness, is validated by the domain core exactly as for
 //! JSON, so both encodings give the same answers and the same errors.
 //!
-//! The domain core keeps no protobuf type. (The JSON request bodies still decode straight into
-//! the domain's `TransitionBatch` and `QSnapshot` through serde, which the journal also uses for
-//! its CBOR records; see the module of each.)
+//! The domain core keeps no protobuf type. The JSON request bodies are wire types too
+//! ([`ingest`], [`session`]), converted into the domain's values with `From`; the domain's
+//! `TransitionBatch` and `QSnapshot` keep serde only for the journal's CBOR records. The session
+//! config (`SessionConfigInput`) is still deserialized by the domain itself.
 
 use crate::online::{
     ActionColumn, HistoryEntry, IngestOutcome, OnlineError, QSnapshot, Schedule, SnapshotOutcome,
     TransitionBatch,
 };
+
+pub mod ingest;
+pub mod session;
 
 /// The prost messages compiled from `proto/htsched.proto` by `build.rs`.
 pub mod pb {
