@@ -92,10 +92,15 @@ pub struct Encoded {
 }
 
 fn encode<T: Serialize>(value: &T) -> Encoded {
-    let mut bytes = Vec::new();
-    ciborium::into_writer(value, &mut bytes).expect("serialising to memory does not fail");
+    let bytes = cbor(value);
     let crc = payload_crc(&bytes);
     Encoded { bytes, crc }
+}
+
+fn cbor<T: Serialize>(value: &T) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    ciborium::into_writer(value, &mut bytes).expect("serialising to memory does not fail");
+    bytes
 }
 
 pub(crate) fn encode_create(
@@ -154,14 +159,14 @@ const FORMAT: u32 = 1;
 /// `last_lsn` must agree). This is the one part of a snapshot that a request to the same session
 /// waits for: docs/durability.md has its cost, measured by `examples/snapshot_lock.rs`.
 pub fn encode_image(handle: &SessionHandle, tenant: &str) -> Vec<u8> {
+    // No CRC here: the snapshot writer computes its own, outside the lock.
     handle.with_session(|session| {
-        encode(&ImageOut {
+        cbor(&ImageOut {
             sid: handle.sid(),
             tenant,
             last_lsn: handle.last_lsn(),
             session,
         })
-        .bytes
     })
 }
 
