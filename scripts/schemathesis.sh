@@ -10,8 +10,9 @@
 # session config, a path of MDPs, columns that depend on the session's features, the ring
 # example's joint size), as `st explain ST202` advises; nothing else is relaxed.
 #
-# Last run (2026-12-15, MAX_EXAMPLES=10, debug build, 2 cores, 18 operations with PUT
-# /v1/sessions/{id} and binary certificate paths): 2,287 cases, all passed. Before the toml
+# Last run (2026-12-15, commit 78a3819: the JSON wire types and the query extractor's int64
+# bounds; MAX_EXAMPLES=10, release build, 2 cores, 18 operations): 2,288 cases, all passed.
+# Before it (the same day, before those changes, debug build): 2,287 cases, all passed. Before the toml
 # covered those two: 2 ST202 (a config's cross-field rule on PUT; random bytes as a binary path).
 # Earlier, before the toml and the int64 query fix: 4 ST202 (the cross-field rules) and 1 ST201
 # (a `wait_ms` past i64::MAX was accepted; now 400 naming it).
