@@ -196,19 +196,21 @@ impl From<pb::QSnapshot> for QSnapshot {
 
 /// The protobuf form of a domain batch (what a client sends; used by tests and the load
 /// example). Action columns of JSON values have no protobuf form and are dropped.
+/// Rows as protobuf `Row` messages (none for an absent column).
+fn rows_out(rows: Option<&[Vec<f64>]>) -> Vec<pb::Row> {
+    rows.unwrap_or_default()
+        .iter()
+        .map(|values| pb::Row {
+            values: values.clone(),
+        })
+        .collect()
+}
+
 impl From<&TransitionBatch> for pb::TransitionBatch {
     fn from(batch: &TransitionBatch) -> Self {
-        let to_rows = |rows: &Option<Vec<Vec<f64>>>| -> Vec<pb::Row> {
-            rows.iter()
-                .flatten()
-                .map(|values| pb::Row {
-                    values: values.clone(),
-                })
-                .collect()
-        };
         let (a_ids, a_vectors) = match &batch.a {
             Some(ActionColumn::Ids(ids)) => (ids.clone(), Vec::new()),
-            Some(ActionColumn::Vectors(v)) => (Vec::new(), to_rows(&Some(v.clone()))),
+            Some(ActionColumn::Vectors(v)) => (Vec::new(), rows_out(Some(v))),
             _ => (Vec::new(), Vec::new()),
         };
         pb::TransitionBatch {
@@ -218,8 +220,8 @@ impl From<&TransitionBatch> for pb::TransitionBatch {
             r: batch.r.clone(),
             s_next: batch.s_next.clone().unwrap_or_default(),
             key: batch.key.clone().unwrap_or_default(),
-            state: to_rows(&batch.state),
-            phi_next: to_rows(&batch.phi_next),
+            state: rows_out(batch.state.as_deref()),
+            phi_next: rows_out(batch.phi_next.as_deref()),
             snapshot: batch.snapshot.as_ref().map(pb::QSnapshot::from),
             a_ids,
             a_vectors,
@@ -229,18 +231,10 @@ impl From<&TransitionBatch> for pb::TransitionBatch {
 
 impl From<&QSnapshot> for pb::QSnapshot {
     fn from(snapshot: &QSnapshot) -> Self {
-        let to_rows = |rows: &Option<Vec<Vec<f64>>>| -> Vec<pb::Row> {
-            rows.iter()
-                .flatten()
-                .map(|values| pb::Row {
-                    values: values.clone(),
-                })
-                .collect()
-        };
         pb::QSnapshot {
             t: snapshot.t,
-            q: to_rows(&snapshot.q),
-            candidates: to_rows(&snapshot.candidates),
+            q: rows_out(snapshot.q.as_deref()),
+            candidates: rows_out(snapshot.candidates.as_deref()),
             weights: snapshot.weights.clone().unwrap_or_default(),
         }
     }
