@@ -181,12 +181,14 @@ impl Application {
         signal: impl Future<Output = ()> + Send + 'static,
     ) -> std::io::Result<()> {
         let addr = self.local_addr();
-        tracing::info!(%addr, "htsched listening");
+        // What the service keeps is said before the address: whoever waits for "listening"
+        // (a supervisor, a test reading the log) has then read it too.
         tracing::info!("{}", storage_notice(&self.state.config));
         tracing::info!(
             budget_bytes = self.state.sessions.limits().max_total_session_bytes,
             "sessions may reserve this much memory together (`limits.max_total_session_bytes`)"
         );
+        tracing::info!(%addr, "htsched listening");
         let state = self.state.clone();
         match auth_notice(&self.state.config, addr) {
             AuthNotice::Warn(message) => tracing::warn!(%addr, "{message}"),
