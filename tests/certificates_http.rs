@@ -452,6 +452,7 @@ async fn the_ring_example_serves_a_valid_path_for_each_regime() {
         let (status, body) = get_json(&app, &format!("/v1/examples/ring?{query}")).await;
         assert_eq!(status, StatusCode::BAD_REQUEST, "{query}: {body}");
         assert_eq!(body["error"]["field"], field, "{query}: {body}");
+        assert_eq!(body["error"]["code"], "bad_query", "{query}: {body}");
     }
     app.stop().await;
 }

@@ -516,16 +516,16 @@ fn parse_count(
         return Ok(default);
     };
     let n: usize = raw.trim().parse().map_err(|_| {
-        ApiError::bad_request(format!(
+        ApiError::bad_query(format!(
             "`{name}` must be a whole number from {min} to {max}, got `{raw}`"
         ))
         .with_field(name)
     })?;
     if !(min..=max).contains(&n) {
-        return Err(ApiError::bad_request(format!(
-            "`{name}` must be from {min} to {max}, got {n}"
-        ))
-        .with_field(name));
+        return Err(
+            ApiError::bad_query(format!("`{name}` must be from {min} to {max}, got {n}"))
+                .with_field(name),
+        );
     }
     Ok(n)
 }
@@ -537,7 +537,7 @@ pub fn ring_params(query: &RingQuery) -> Result<(RingRegime, usize, usize), ApiE
         Some("length") => RingRegime::Length,
         Some("curvature") => RingRegime::Curvature,
         Some(other) => {
-            return Err(ApiError::bad_request(format!(
+            return Err(ApiError::bad_query(format!(
                 "`regime` must be `length`, `curvature` or `kink`, got `{other}`"
             ))
             .with_field("regime"))
@@ -547,7 +547,7 @@ pub fn ring_params(query: &RingQuery) -> Result<(RingRegime, usize, usize), ApiE
     let k = parse_count(query.k.as_deref(), "k", 101, 2, MAX_RING_KNOTS)?;
     let numbers = n.saturating_mul(n).saturating_mul(3).saturating_mul(k);
     if numbers > MAX_RING_NUMBERS {
-        return Err(ApiError::bad_request(format!(
+        return Err(ApiError::bad_query(format!(
             "n = {n} and k = {k} give n²·3·k = {numbers} transition numbers, above the limit of {MAX_RING_NUMBERS}; lower `n` or `k`"
         ))
         .with_field("k"));
@@ -572,7 +572,7 @@ pub async fn ring_example(Query(query): Query<RingQuery>) -> Result<Response, Ap
         let path = engine::ring_example(regime, n, k).map_err(|error| match error {
             // Our own bounds passed, so this is the engine's stricter one: still a bad parameter.
             engine::CertifyError::InvalidInput { field, message } => {
-                ApiError::bad_request(format!("`{field}`: {message}")).with_field(field)
+                ApiError::bad_query(format!("`{field}`: {message}")).with_field(field)
             }
             other => ApiError::from(other),
         })?;

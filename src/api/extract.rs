@@ -68,12 +68,8 @@ impl<T: DeserializeOwned, S: Send + Sync> FromRequestParts<S> for Query<T> {
                 } else {
                     path
                 };
-                ApiError::new(
-                    StatusCode::BAD_REQUEST,
-                    "bad_query",
-                    format!("Failed to deserialize query string: {error}"),
-                )
-                .with_field(field)
+                ApiError::bad_query(format!("Failed to deserialize query string: {error}"))
+                    .with_field(field)
             })
     }
 }

@@ -237,7 +237,7 @@ pub async fn get_history(
             history_csv(&handle.history()),
         )
             .into_response()),
-        other => Err(ApiError::bad_request(format!(
+        other => Err(ApiError::bad_query(format!(
             "unknown history format `{other}` (expected `json` or `csv`)"
         ))
         .with_field("format")),

@@ -219,6 +219,8 @@ async fn history_csv_has_a_flat_header_and_one_parsable_row_per_tick() {
     }
     let (status, body) = app.get_json("/v1/sessions/c-1/history?format=xml").await;
     assert_eq!(status, 400, "{body}");
+    assert_eq!(body["error"]["code"], "bad_query", "{body}");
+    assert_eq!(body["error"]["field"], "format", "{body}");
 }
 
 #[tokio::test]
