@@ -2,7 +2,7 @@
 # The project's whole test suite (the README's test command; CI runs it after fmt and clippy).
 #   1. cargo test: unit, property and real-socket integration tests of the service;
 #   2. the Python client, its PyTorch integration and the evaluation suite's own tests (pytest),
-#      against the real server binary that step 1 built;
+#      with the suite's `--quick` run end to end, against the real server binary that step 1 built;
 #   3. the dashboards and alerts against a real Prometheus scraping a live server;
 #   4. sharded replicas behind Debian's nginx (three, a SIGKILL, a restart, a fourth), and the
 #      Kubernetes manifests validated offline.
