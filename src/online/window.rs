@@ -564,7 +564,7 @@ impl Windows {
     }
 
     /// [`Self::advance`] for a tabular session: the same moves in the same order, through
-    /// [`Self::add_tabular`] and [`Self::remove_tabular`]. Every transition passes through here
+    /// [`Self::add_tabular`], [`Self::move_tabular_to_old`] and [`Self::remove_tabular`]. Every transition passes through here
     /// four times (into R, R → O, out of O), which made it the largest entry of the ingest
     /// profile (docs/capacity.md, "Ingest hot path").
     fn advance_tabular(&mut self, t: u64, w1: u64) {
@@ -583,8 +583,7 @@ impl Windows {
             if self.steps[row] as i128 > t - w1 {
                 break;
             }
-            self.remove_tabular::<RECENT>(row);
-            self.add_tabular::<OLD>(row);
+            self.move_tabular_to_old(row);
             self.in_o += 1;
         }
         while self.head < self.in_o {
@@ -614,6 +613,39 @@ impl Windows {
         acc.n[W] += 1;
         acc.sum_r[W] += r;
         acc.sum_rr[W] += r * r;
+    }
+
+    /// [`Self::remove_tabular`] from R then [`Self::add_tabular`] to O of ring row `row`, fused:
+    /// the same integer results and the same floating-point operations on each sum, with the
+    /// row's columns and accumulators looked up once instead of twice.
+    #[inline(always)]
+    fn move_tabular_to_old(&mut self, row: usize) {
+        let k = self.keys[row] as usize;
+        let r = self.rewards[row];
+        let nx = &mut self.next_accs[self.nexts[row] as usize];
+        let [c_r, c_o] = nx.c;
+        nx.c = [c_r - 1, c_o + 1];
+        let acc = &mut self.accs[k];
+        // Out of R (the other count is c_o), then into O (the other count is now c_r − 1).
+        // Σc_R·c_O ≥ c_R·c_O ≥ c_o while the row is in R, so the subtraction cannot wrap.
+        acc.s2[0] -= 2 * c_r - 1;
+        acc.s2[1] = acc.s2[1] - c_o + (c_r - 1);
+        acc.s2[2] += 2 * c_o + 1;
+        acc.n[RECENT] -= 1;
+        if acc.n[RECENT] == 0 {
+            acc.sum_r[RECENT] = 0.0;
+            acc.sum_rr[RECENT] = 0.0;
+            acc.sum_phi2[RECENT] = 0.0;
+            acc.sc2[RECENT] = 0.0;
+            acc.nc_sc[RECENT] = 0.0;
+            acc.phi_sc2[RECENT] = 0.0;
+        } else {
+            acc.sum_r[RECENT] -= r;
+            acc.sum_rr[RECENT] -= r * r;
+        }
+        acc.n[OLD] += 1;
+        acc.sum_r[OLD] += r;
+        acc.sum_rr[OLD] += r * r;
     }
 
     /// [`Self::remove`] of ring row `row` from window `W` of a tabular session (see
@@ -764,6 +796,15 @@ impl Windows {
             let [rr, ro, oo] = acc.s2;
             let (nr, no) = (acc.n[RECENT], acc.n[OLD]);
             let exact = || -> Option<f64> {
+                // With counts below 2^15 every term is below 2^61 and the sum fits i64, which
+                // converts to f64 in one instruction (i128 needs a library call): the same
+                // integers, so the same result.
+                if nr < 1 << 15 && no < 1 << 15 {
+                    let (rr, ro, oo) = (rr as i64, ro as i64, oo as i64);
+                    let (nr, no) = (nr as i64, no as i64);
+                    let num = rr * (no * no) - 2 * ro * (nr * no) + oo * (nr * nr);
+                    return Some(num as f64 / ((nr * nr) as f64 * (no * no) as f64));
+                }
                 // With counts below 2^31 every product is below 2^124 and the sum fits i128;
                 // plain i128 multiplication avoids the slow overflow-checked routine.
                 if nr >= 1 << 31 || no >= 1 << 31 {
@@ -780,7 +821,10 @@ impl Windows {
             });
             // One-hot rows: Σ‖φ_i − μ‖² = n − Σc²/n, so tr Σ = (n² − Σc²) / (n(n − 1)).
             let tr = |n: u64, sq: u64| {
-                if n >= 2 {
+                if (2..1 << 32).contains(&n) {
+                    // n² fits u64 (and Σc² ≤ n²): u128 as below, without its library call.
+                    (n * n).saturating_sub(sq) as f64 / (n as f64 * (n - 1) as f64)
+                } else if n >= 2 {
                     let n128 = n as u128;
                     (n128 * n128).saturating_sub(sq as u128) as f64 / (n as f64 * (n - 1) as f64)
                 } else {
@@ -975,6 +1019,40 @@ mod tests {
             w.remove(w.head, OLD);
             w.evict_head();
         }
+    }
+
+    #[test]
+    fn tabular_key_stats_take_the_i128_formulas_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut w = Windows::new(true, 0, 1 << 20, 1);
+        for step in 1..=20_000u64 {
+            let key = rng.random_range(0..40u64);
+            let next = rng.random_range(0..(1 + key % 9));
+            w.push_tabular(step, key, 0.0, next);
+        }
+        w.advance(20_000, 8_000);
+        let mut checked = 0;
+        for (&key, &k) in &w.key_index {
+            let acc = &w.accs[k as usize];
+            let [rr, ro, oo] = acc.s2.map(|v| v as i128);
+            let [nr, no] = acc.n.map(|v| v as i128);
+            let st = w.key_stats(k);
+            if nr > 0 && no > 0 {
+                let num = rr * (no * no) - 2 * ro * (nr * no) + oo * (nr * nr);
+                let dp2 = num as f64 / ((nr * nr) as f64 * (no * no) as f64);
+                assert_eq!(st.dp2.to_bits(), dp2.to_bits(), "key {key}");
+                checked += 1;
+            }
+            let tr = |n: i128, sq: i128| (n * n - sq) as f64 / (n as f64 * (n - 1) as f64);
+            if nr >= 2 {
+                assert_eq!(st.tr_r.to_bits(), tr(nr, rr).to_bits(), "key {key}");
+            }
+            if no >= 2 {
+                assert_eq!(st.tr_o.to_bits(), tr(no, oo).to_bits(), "key {key}");
+            }
+        }
+        assert!(checked >= 30, "{checked} keys in both windows");
     }
 
     #[test]
