@@ -564,9 +564,9 @@ impl Windows {
     }
 
     /// [`Self::advance`] for a tabular session: the same moves in the same order, through
-    /// [`Self::add_tabular`], [`Self::move_tabular_to_old`] and [`Self::remove_tabular`]. Every transition passes through here
-    /// four times (into R, R → O, out of O), which made it the largest entry of the ingest
-    /// profile (docs/capacity.md, "Ingest hot path").
+    /// [`Self::add_tabular`], [`Self::move_tabular_to_old`] and [`Self::remove_tabular`]. Every
+    /// transition passes through here three times (into R, R → O, out of O), which made it the
+    /// largest entry of the ingest profile (docs/capacity.md, "Ingest hot path").
     fn advance_tabular(&mut self, t: u64, w1: u64) {
         let t = t as i128;
         let w1 = w1 as i128;
