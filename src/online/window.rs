@@ -46,6 +46,25 @@ pub struct KeyAcc {
     pub phi_sc2: [f64; 2],
 }
 
+impl KeyAcc {
+    /// Reward `r` has left window `w` (the count already lowered): the floating sums follow it,
+    /// or all of the window's are reset to exactly 0 when it emptied.
+    #[inline(always)]
+    fn release_reward(&mut self, w: usize, r: f64) {
+        if self.n[w] == 0 {
+            self.sum_r[w] = 0.0;
+            self.sum_rr[w] = 0.0;
+            self.sum_phi2[w] = 0.0;
+            self.sc2[w] = 0.0;
+            self.nc_sc[w] = 0.0;
+            self.phi_sc2[w] = 0.0;
+        } else {
+            self.sum_r[w] -= r;
+            self.sum_rr[w] -= r * r;
+        }
+    }
+}
+
 /// One cluster's running sums in one window (vector sessions); its φ sum lives in
 /// `Windows::cluster_phi`.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
@@ -406,31 +425,22 @@ impl Windows {
         let width = self.width;
         let acc = &mut self.accs[k];
         acc.n[w] -= 1;
+        acc.release_reward(w, r);
         let base = k * 2 * width + w * width;
         if acc.n[w] == 0 {
-            acc.sum_r[w] = 0.0;
-            acc.sum_rr[w] = 0.0;
-            acc.sum_phi2[w] = 0.0;
-            acc.sc2[w] = 0.0;
-            acc.nc_sc[w] = 0.0;
-            acc.phi_sc2[w] = 0.0;
             self.phi_sums[base..base + width].fill(0.0);
             if !self.tabular {
                 self.phi_nc_sums[base..base + width].fill(0.0);
             }
-        } else {
-            acc.sum_r[w] -= r;
-            acc.sum_rr[w] -= r * r;
-            if !self.tabular {
-                let phi = &self.phi[row * width..(row + 1) * width];
-                let sums = &mut self.phi_sums[base..base + width];
-                let mut norm2 = 0.0;
-                for (s, &x) in sums.iter_mut().zip(phi) {
-                    *s -= x;
-                    norm2 += x * x;
-                }
-                self.accs[k].sum_phi2[w] -= norm2;
+        } else if !self.tabular {
+            let phi = &self.phi[row * width..(row + 1) * width];
+            let sums = &mut self.phi_sums[base..base + width];
+            let mut norm2 = 0.0;
+            for (s, &x) in sums.iter_mut().zip(phi) {
+                *s -= x;
+                norm2 += x * x;
             }
+            self.accs[k].sum_phi2[w] -= norm2;
         }
     }
 
@@ -632,17 +642,7 @@ impl Windows {
         acc.s2[1] = acc.s2[1] - c_o + (c_r - 1);
         acc.s2[2] += 2 * c_o + 1;
         acc.n[RECENT] -= 1;
-        if acc.n[RECENT] == 0 {
-            acc.sum_r[RECENT] = 0.0;
-            acc.sum_rr[RECENT] = 0.0;
-            acc.sum_phi2[RECENT] = 0.0;
-            acc.sc2[RECENT] = 0.0;
-            acc.nc_sc[RECENT] = 0.0;
-            acc.phi_sc2[RECENT] = 0.0;
-        } else {
-            acc.sum_r[RECENT] -= r;
-            acc.sum_rr[RECENT] -= r * r;
-        }
+        acc.release_reward(RECENT, r);
         acc.n[OLD] += 1;
         acc.sum_r[OLD] += r;
         acc.sum_rr[OLD] += r * r;
@@ -662,17 +662,7 @@ impl Windows {
         acc.s2[2 * W] -= 2 * old - 1;
         acc.s2[1] -= other;
         acc.n[W] -= 1;
-        if acc.n[W] == 0 {
-            acc.sum_r[W] = 0.0;
-            acc.sum_rr[W] = 0.0;
-            acc.sum_phi2[W] = 0.0;
-            acc.sc2[W] = 0.0;
-            acc.nc_sc[W] = 0.0;
-            acc.phi_sc2[W] = 0.0;
-        } else {
-            acc.sum_r[W] -= r;
-            acc.sum_rr[W] -= r * r;
-        }
+        acc.release_reward(W, r);
     }
 
     /// Recompute every floating sum from the ring (counts are exact integers and stay).
