@@ -194,8 +194,6 @@ impl From<pb::QSnapshot> for QSnapshot {
     }
 }
 
-/// The protobuf form of a domain batch (what a client sends; used by tests and the load
-/// example). Action columns of JSON values have no protobuf form and are dropped.
 /// Rows as protobuf `Row` messages (none for an absent column).
 fn rows_out(rows: Option<&[Vec<f64>]>) -> Vec<pb::Row> {
     rows.unwrap_or_default()
@@ -206,6 +204,8 @@ fn rows_out(rows: Option<&[Vec<f64>]>) -> Vec<pb::Row> {
         .collect()
 }
 
+/// The protobuf form of a domain batch (what a client sends; used by tests and the load
+/// example). Action columns of JSON values have no protobuf form and are dropped.
 impl From<&TransitionBatch> for pb::TransitionBatch {
     fn from(batch: &TransitionBatch) -> Self {
         let (a_ids, a_vectors) = match &batch.a {
