@@ -14,8 +14,10 @@ regret, the true drift and τ, in `DIR/runs.jsonl`; `--summary` then prints:
 - regret in the burn-in and in the moving phase, paired against the static learners.
 
 Variants: `static:<eta>` (a constant step), `tracking:<json>` (the preset plus session fields)
-with base `--base`, and `oracle:<eta>` (the base in the burn-in, then `eta` from the first moving
-step: what a detector with no lag and a known right step would give).
+with base `--base`, `oracle:<eta>` (the base in the burn-in, then `eta` from the first moving
+step: what a detector with no lag and a known right step would give), `speed:<eta>:<lag>` (the
+tracking law from the true speed, never below base) and `speed2:<p>` (η0·(u/v0)^p in
+[η0/4, 4η0] from the true speed: a law that may also lower η, read perfectly).
 """
 
 from __future__ import annotations
@@ -112,6 +114,28 @@ def _run(job):
 
         orig = tasks._Schedule
         tasks._Schedule = lambda *a, **k: _Oracle(base_eta, speed_eta, task.cfg["burn_in"])
+        try:
+            out = task.run({"method": "oracle"}, base, seed, True, url)
+        finally:
+            tasks._Schedule = orig
+    elif kind == "speed2":
+        # Two-sided: η = η0·(u/v0)^p clipped to [η0/4, 4η0] from the true speed u now (η0 in the
+        # burn-in). The moving phase's speeds are log-uniform around v0, so η0 is the step at the
+        # typical speed and slower segments get a smaller one: the ceiling of a law that may
+        # also lower η, with a perfect, instant speed reading.
+        power = float(arg)
+        base = {"eta": base_eta}
+        tau = task.tau(seed, True)
+        h, v0 = task.cfg["h"], task.cfg["v0"]
+
+        def speed2_eta(tick):
+            if tick <= task.cfg["burn_in"]:
+                return base_eta
+            u = (tau[tick] - tau[tick - h]) / h
+            return float(np.clip(base_eta * (u / v0) ** power, base_eta / 4, 4 * base_eta))
+
+        orig = tasks._Schedule
+        tasks._Schedule = lambda *a, **k: _Oracle(base_eta, speed2_eta, task.cfg["burn_in"])
         try:
             out = task.run({"method": "oracle"}, base, seed, True, url)
         finally:
@@ -342,6 +366,40 @@ def slim(rows):
     return out
 
 
+def paired(rows, out_lines):
+    """Every variant against the static learner at `--base` (`static:<base>`), paired by seed:
+    mean ± se of the relative improvement (+ = better: less regret on the ring, more area on
+    the cliff), with the count of seeds better, over the whole run and over the moving phase."""
+    by = {}
+    for r in rows:
+        t, v, _, s = r["job"]
+        x = np.asarray(r["curve_x"], float)
+        c = np.asarray(r["curve"], float)
+        moving = float((c[x > r["burn_in"]] * r["h"]).sum()) if t.startswith("ring") else math.nan
+        by.setdefault((t, v), {})[s] = (r["metric"], moving)
+    bases = {r["job"][0]: r["job"][2] for r in rows if not r["job"][1].startswith("static")}
+    out_lines.append("\n### paired against the static learner at the base\n")
+    out_lines.append("| task | variant | improvement, whole run | better | moving phase only |")
+    out_lines.append("|---|---|---|---|---|")
+
+    def mse(a):
+        a = np.asarray(a, float)
+        if len(a) < 2 or not np.all(np.isfinite(a)):
+            return "—"
+        return f"{100 * a.mean():+.1f} % ± {100 * a.std(ddof=1) / math.sqrt(len(a)):.1f}"
+
+    for (t, v), d in sorted(by.items()):
+        ref = by.get((t, f"static:{bases.get(t, math.nan):g}"))
+        if ref is None:
+            continue
+        seeds = sorted(set(d) & set(ref))
+        sign = -1.0 if t.startswith("ring") else 1.0
+        total = [sign * (d[s][0] - ref[s][0]) / abs(ref[s][0]) for s in seeds]
+        moving = [sign * (d[s][1] - ref[s][1]) / abs(ref[s][1]) for s in seeds]
+        better = sum(1 for a in total if a > 0)
+        out_lines.append(f"| {t} | {v} | {mse(total)} | {better}/{len(seeds)} | {mse(moving)} |")
+
+
 def by_b(by, t, v, s):
     for k in by:
         if k[0] == t and k[1] == v and k[3] == s:
@@ -391,14 +449,19 @@ def main(argv=None) -> int:
     rows = [json.loads(line) for line in sink.read_text().splitlines()]
     lines = [f"probe of `tracking` on seeds {sorted({r['job'][3] for r in rows})}; regret × h summed, mean ± se over seeds;"
              " η columns over ticks; lags in ticks (h = 500 steps) after the first moving tick"]
-    summarise(rows, args.base, lines)
-    signal_lag(rows, args.base, lines)
-    null_and_bellman(rows, lines)
+    paired(rows, lines)
+    # The per-tick tables read regret per check and η per tick: the ring's tasks only.
+    ring = [r for r in rows if r["job"][0].startswith("ring")]
+    if ring:
+        summarise(ring, args.base, lines)
+        signal_lag(ring, args.base, lines)
+        null_and_bellman(ring, lines)
     text = "\n".join(lines)
     (out / "summary.md").write_text(text)
     (out / "results.json").write_text(json.dumps({"seeds": sorted({r["job"][3] for r in rows}),
                                                   "runs": slim(rows)}, indent=0))
-    plot_eta(rows, args.base, out / "eta.png", min(r["job"][3] for r in rows))
+    if ring:
+        plot_eta(ring, args.base, out / "eta.png", min(r["job"][3] for r in ring))
     print(text)
     return 0
 
