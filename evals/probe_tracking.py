@@ -17,7 +17,10 @@ Variants: `static:<eta>` (a constant step), `tracking:<json>` (the preset plus s
 with base `--base`, `oracle:<eta>` (the base in the burn-in, then `eta` from the first moving
 step: what a detector with no lag and a known right step would give), `speed:<eta>:<lag>` (the
 tracking law from the true speed, never below base) and `speed2:<p>` (η0·(u/v0)^p in
-[η0/4, 4η0] from the true speed: a law that may also lower η, read perfectly).
+[η0/4, 4η0] from the true speed: a law that may also lower η, read perfectly). For the
+planning task (base `--plan-base D/B`): `static:D/B`, `pdepth:D` (depth D from the first moving
+step) and `pbudget:p` (B0·(u/v0)^p simulations in [B0/4, 4·B0] from the true speed; the task
+keeps the total simulation count at the fixed setting's).
 """
 
 from __future__ import annotations
@@ -77,14 +80,35 @@ class _Oracle:
         return self.local
 
 
+class _PlanOracle:
+    """A planner-side schedule: base (D0, B0) until the burn-in ends, then `rule(tick)`."""
+
+    def __init__(self, d0, b0, rule, burn_in):
+        self.base_schedule = {"depth": d0, "budget": b0}
+        self.rule, self.burn_in = rule, burn_in
+        self.sess = object()
+        self.local = {"tick": [], "depth": [], "budget": []}
+
+    def step(self, batch, q, weights, tick):
+        d, b = self.rule(tick) if tick > self.burn_in else (self.base_schedule["depth"],
+                                                            self.base_schedule["budget"])
+        self.local["tick"].append(tick)
+        self.local["depth"].append(d)
+        self.local["budget"].append(b)
+        return {"depth": d, "budget": b}
+
+    def close(self):
+        return self.local
+
+
 _W: dict = {}
 
 
-def _init(cfg, url):
-    harness.worker_init(cfg, False, {"ring", "cliff"}, url)
+def _init(cfg, url, plan_base):
+    harness.worker_init(cfg, False, {"ring", "cliff", "planning"}, url)
     service.flatten_history = _flatten
-    _W["cfg"], _W["url"] = cfg, url
-    _W["tasks"] = harness.tabular_tasks(cfg, False, {"ring", "cliff"})
+    _W["cfg"], _W["url"], _W["plan_base"] = cfg, url, plan_base
+    _W["tasks"] = harness.tabular_tasks(cfg, False, {"ring", "cliff", "planning"})
 
 
 def _run(job):
@@ -93,7 +117,13 @@ def _run(job):
     task = _W["tasks"][task_name]
     kind, _, arg = variant.partition(":")
     t0 = time.time()
-    if kind == "static":
+    d_plan, _, b_plan = _W["plan_base"].partition("/")
+    base_plan = {"depth": int(d_plan), "budget": int(b_plan)}
+    if kind == "static" and task_name.startswith("planning"):
+        d, _, b = arg.partition("/")
+        base = {"depth": int(d), "budget": int(b)}
+        out = task.run(None, base, seed, True, url)
+    elif kind == "static":
         base = {"eta": float(arg)}
         out = task.run(None, base, seed, True, url)
     elif kind == "speed":
@@ -140,6 +170,27 @@ def _run(job):
             out = task.run({"method": "oracle"}, base, seed, True, url)
         finally:
             tasks._Schedule = orig
+    elif kind in ("pdepth", "pbudget"):
+        # Planning: `pdepth:D` searches D deep from the first moving step; `pbudget:p` asks for
+        # B0·(u/v0)^p simulations (in [B0/4, 4·B0]) from the true speed u. The task keeps the
+        # run's total simulated transitions at the fixed setting's either way.
+        base = {"depth": int(base_plan["depth"]), "budget": int(base_plan["budget"])}
+        d0, b0 = float(base["depth"]), float(base["budget"])
+        tau = task.tau(seed, True)
+        h, v0 = task.cfg["h"], task.cfg["v0"]
+
+        def rule(tick):
+            if kind == "pdepth":
+                return float(arg), b0
+            u = (tau[tick] - tau[tick - h]) / h
+            return d0, float(np.clip(b0 * (u / v0) ** float(arg), b0 / 4, 4 * b0))
+
+        orig = tasks._Schedule
+        tasks._Schedule = lambda *a, **k: _PlanOracle(d0, b0, rule, task.cfg["burn_in"])
+        try:
+            out = task.run({"method": "oracle"}, base, seed, True, url)
+        finally:
+            tasks._Schedule = orig
     elif kind == "oracle":
         base = {"eta": base_eta}
         orig = tasks._Schedule
@@ -149,7 +200,7 @@ def _run(job):
         finally:
             tasks._Schedule = orig
     else:
-        base = {"eta": base_eta}
+        base = dict(base_plan) if task_name.startswith("planning") else {"eta": base_eta}
         name = "probe_" + variant
         session = {"preset": "tracking"}
         session.update(json.loads(arg or "{}"))
@@ -366,18 +417,18 @@ def slim(rows):
     return out
 
 
-def paired(rows, out_lines):
-    """Every variant against the static learner at `--base` (`static:<base>`), paired by seed:
-    mean ± se of the relative improvement (+ = better: less regret on the ring, more area on
-    the cliff), with the count of seeds better, over the whole run and over the moving phase."""
+def paired(rows, out_lines, ref_of):
+    """Every variant against the static learner at the base (`ref_of(task)`), paired by seed:
+    mean ± se of the relative improvement (+ = better: less regret on the ring and in planning,
+    more area on the cliff), with the count of seeds better, over the whole run and over the
+    moving phase (regret tasks only)."""
     by = {}
     for r in rows:
         t, v, _, s = r["job"]
         x = np.asarray(r["curve_x"], float)
         c = np.asarray(r["curve"], float)
-        moving = float((c[x > r["burn_in"]] * r["h"]).sum()) if t.startswith("ring") else math.nan
+        moving = float((c[x > r["burn_in"]] * r["h"]).sum()) if not t.startswith("cliff") else math.nan
         by.setdefault((t, v), {})[s] = (r["metric"], moving)
-    bases = {r["job"][0]: r["job"][2] for r in rows if not r["job"][1].startswith("static")}
     out_lines.append("\n### paired against the static learner at the base\n")
     out_lines.append("| task | variant | improvement, whole run | better | moving phase only |")
     out_lines.append("|---|---|---|---|---|")
@@ -389,11 +440,11 @@ def paired(rows, out_lines):
         return f"{100 * a.mean():+.1f} % ± {100 * a.std(ddof=1) / math.sqrt(len(a)):.1f}"
 
     for (t, v), d in sorted(by.items()):
-        ref = by.get((t, f"static:{bases.get(t, math.nan):g}"))
+        ref = by.get((t, ref_of(t)))
         if ref is None:
             continue
         seeds = sorted(set(d) & set(ref))
-        sign = -1.0 if t.startswith("ring") else 1.0
+        sign = 1.0 if t.startswith("cliff") else -1.0  # regret on the ring and planning
         total = [sign * (d[s][0] - ref[s][0]) / abs(ref[s][0]) for s in seeds]
         moving = [sign * (d[s][1] - ref[s][1]) / abs(ref[s][1]) for s in seeds]
         better = sum(1 for a in total if a > 0)
@@ -414,6 +465,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", nargs="+", default=["ring_length", "ring_curvature"])
     ap.add_argument("--variants", nargs="+", default=["static:0.15", "static:0.2", "static:0.3", "tracking:"])
     ap.add_argument("--base", type=float, default=0.15)
+    ap.add_argument("--plan-base", default="1/192", help="the planning task's base D/B")
     ap.add_argument("--out", required=True)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--summary", action="store_true", help="only summarise DIR/runs.jsonl")
@@ -430,7 +482,9 @@ def main(argv=None) -> int:
         jobs = []
         for t in args.tasks:
             for v in args.variants:
-                b = float(v.partition(":")[2]) if v.startswith("static") else args.base
+                b = v.partition(":")[2] if v.startswith("static") else args.base
+                if v.startswith("static") and not t.startswith("planning"):
+                    b = float(b)
                 for s in args.seeds:
                     j = (t, v, b, s)
                     if tuple(j) not in done and list(j) not in [list(d) for d in done]:
@@ -438,7 +492,7 @@ def main(argv=None) -> int:
         srv = start_server(print)
         t0 = time.time()
         try:
-            with mp.get_context("spawn").Pool(args.workers, initializer=_init, initargs=(cfg, srv.url)) as pool, \
+            with mp.get_context("spawn").Pool(args.workers, initializer=_init, initargs=(cfg, srv.url, args.plan_base)) as pool, \
                     sink.open("a") as fh:
                 for i, r in enumerate(pool.imap_unordered(_run, jobs)):
                     fh.write(json.dumps(r, default=float) + "\n")
@@ -449,7 +503,8 @@ def main(argv=None) -> int:
     rows = [json.loads(line) for line in sink.read_text().splitlines()]
     lines = [f"probe of `tracking` on seeds {sorted({r['job'][3] for r in rows})}; regret × h summed, mean ± se over seeds;"
              " η columns over ticks; lags in ticks (h = 500 steps) after the first moving tick"]
-    paired(rows, lines)
+    paired(rows, lines, lambda t: f"static:{args.plan_base}" if t.startswith("planning")
+           else f"static:{args.base:g}")
     # The per-tick tables read regret per check and η per tick: the ring's tasks only.
     ring = [r for r in rows if r["job"][0].startswith("ring")]
     if ring:
