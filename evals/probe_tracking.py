@@ -101,6 +101,16 @@ class _PlanOracle:
         return self.local
 
 
+def _run_with(schedule, task, base, seed, url):
+    """One drifting run of `task` with `schedule` in place of the service session."""
+    orig = tasks._Schedule
+    tasks._Schedule = lambda *a, **k: schedule
+    try:
+        return task.run({"method": "oracle"}, base, seed, True, url)
+    finally:
+        tasks._Schedule = orig
+
+
 _W: dict = {}
 
 
@@ -142,12 +152,7 @@ def _run(job):
             u = (tau[t] - tau[t - h]) / h
             return float(np.clip(eta_ref * (u / v0) ** (2.0 / 3.0), base_eta, 4 * base_eta))
 
-        orig = tasks._Schedule
-        tasks._Schedule = lambda *a, **k: _Oracle(base_eta, speed_eta, task.cfg["burn_in"])
-        try:
-            out = task.run({"method": "oracle"}, base, seed, True, url)
-        finally:
-            tasks._Schedule = orig
+        out = _run_with(_Oracle(base_eta, speed_eta, task.cfg["burn_in"]), task, base, seed, url)
     elif kind == "speed2":
         # Two-sided: η = η0·(u/v0)^p clipped to [η0/4, 4η0] from the true speed u now (η0 in the
         # burn-in). The moving phase's speeds are log-uniform around v0, so η0 is the step at the
@@ -164,16 +169,11 @@ def _run(job):
             u = (tau[tick] - tau[tick - h]) / h
             return float(np.clip(base_eta * (u / v0) ** power, base_eta / 4, 4 * base_eta))
 
-        orig = tasks._Schedule
-        tasks._Schedule = lambda *a, **k: _Oracle(base_eta, speed2_eta, task.cfg["burn_in"])
-        try:
-            out = task.run({"method": "oracle"}, base, seed, True, url)
-        finally:
-            tasks._Schedule = orig
+        out = _run_with(_Oracle(base_eta, speed2_eta, task.cfg["burn_in"]), task, base, seed, url)
     elif kind in ("pdepth", "pbudget"):
         # Planning: `pdepth:D` searches D deep from the first moving step; `pbudget:p` asks for
-        # B0·(u/v0)^p simulations (in [B0/4, 4·B0]) from the true speed u. The task keeps the
-        # run's total simulated transitions at the fixed setting's either way.
+        # B0·(u/v0)^p simulations (in [B0/4, 4·B0]) from the true speed u. The task rescales B
+        # so that the run's simulated transitions stay near the fixed setting's either way.
         base = {"depth": int(base_plan["depth"]), "budget": int(base_plan["budget"])}
         d0, b0 = float(base["depth"]), float(base["budget"])
         tau = task.tau(seed, True)
@@ -185,20 +185,10 @@ def _run(job):
             u = (tau[tick] - tau[tick - h]) / h
             return d0, float(np.clip(b0 * (u / v0) ** float(arg), b0 / 4, 4 * b0))
 
-        orig = tasks._Schedule
-        tasks._Schedule = lambda *a, **k: _PlanOracle(d0, b0, rule, task.cfg["burn_in"])
-        try:
-            out = task.run({"method": "oracle"}, base, seed, True, url)
-        finally:
-            tasks._Schedule = orig
+        out = _run_with(_PlanOracle(d0, b0, rule, task.cfg["burn_in"]), task, base, seed, url)
     elif kind == "oracle":
         base = {"eta": base_eta}
-        orig = tasks._Schedule
-        tasks._Schedule = lambda *a, **k: _Oracle(base_eta, float(arg), task.cfg["burn_in"])
-        try:
-            out = task.run({"method": "oracle"}, base, seed, True, url)
-        finally:
-            tasks._Schedule = orig
+        out = _run_with(_Oracle(base_eta, float(arg), task.cfg["burn_in"]), task, base, seed, url)
     else:
         base = dict(base_plan) if task_name.startswith("planning") else {"eta": base_eta}
         name = "probe_" + variant
@@ -451,6 +441,13 @@ def paired(rows, out_lines, ref_of):
         out_lines.append(f"| {t} | {v} | {mse(total)} | {better}/{len(seeds)} | {mse(moving)} |")
 
 
+def _fits(task, variant):
+    """Whether a variant applies to a task: D/B schedules to planning, η schedules to the rest."""
+    kind, _, arg = variant.partition(":")
+    planning_variant = kind in ("pdepth", "pbudget") or (kind == "static" and "/" in arg)
+    return kind == "tracking" or planning_variant == task.startswith("planning")
+
+
 def by_b(by, t, v, s):
     for k in by:
         if k[0] == t and k[1] == v and k[3] == s:
@@ -482,6 +479,8 @@ def main(argv=None) -> int:
         jobs = []
         for t in args.tasks:
             for v in args.variants:
+                if not _fits(t, v):
+                    continue
                 b = v.partition(":")[2] if v.startswith("static") else args.base
                 if v.startswith("static") and not t.startswith("planning"):
                     b = float(b)
