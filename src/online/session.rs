@@ -475,35 +475,22 @@ impl Session {
     fn apply(&mut self, p: Prepared) -> IngestOutcome {
         let (ticks0, updates0, holds0) = (self.ticks_total, self.updates_total, self.holds_total);
         let mut tick_seconds = Vec::new();
-        let h = self.config.h;
         let width = self.encoder.as_ref().map_or(0, |e| e.spec.phi_dim());
-        for i in 0..p.len() {
-            let s = p.steps[i];
-            // Every tick strictly before this step closes now.
-            while self.last_tick + h < s {
-                let t = self.last_tick + h;
-                self.timed_tick(t, &mut tick_seconds);
+        if self.encoder.is_none() {
+            // Tabular: the columns zipped, so the loop indexes none of them.
+            let rows = p.steps.iter().zip(&p.keys).zip(&p.rewards).zip(&p.nexts);
+            for (((&s, &key), &r), &next) in rows {
+                self.before_row(s, &mut tick_seconds);
+                self.windows.push_tabular(s, key, r, next);
+                self.after_row(s, &mut tick_seconds);
             }
-            if self.encoder.is_none() {
-                self.windows
-                    .push_tabular(s, p.keys[i], p.rewards[i], p.nexts[i]);
-            } else {
-                self.windows.push_vector(
-                    s,
-                    p.keys[i],
-                    p.rewards[i],
-                    &p.phi[i * width..(i + 1) * width],
-                );
-            }
-            if self.any_transition && s == self.step {
-                self.at_step += 1;
-            } else {
-                self.at_step = 1;
-            }
-            self.any_transition = true;
-            self.step = s;
-            if s == self.last_tick + h {
-                self.timed_tick(s, &mut tick_seconds);
+        } else {
+            for i in 0..p.len() {
+                let s = p.steps[i];
+                self.before_row(s, &mut tick_seconds);
+                let phi = &p.phi[i * width..(i + 1) * width];
+                self.windows.push_vector(s, p.keys[i], p.rewards[i], phi);
+                self.after_row(s, &mut tick_seconds);
             }
         }
         self.transitions_total += p.len() as u64;
@@ -519,6 +506,32 @@ impl Session {
             snapshot: None,
             tick_seconds,
             lsn: 0,
+        }
+    }
+
+    /// Before a transition of step `s` is appended: every tick strictly before `s` closes now.
+    #[inline(always)]
+    fn before_row(&mut self, s: u64, tick_seconds: &mut Vec<f64>) {
+        let h = self.config.h;
+        while self.last_tick + h < s {
+            let t = self.last_tick + h;
+            self.timed_tick(t, tick_seconds);
+        }
+    }
+
+    /// After a transition of step `s` was appended: the session's step, and the tick `s` closes
+    /// when it is one.
+    #[inline(always)]
+    fn after_row(&mut self, s: u64, tick_seconds: &mut Vec<f64>) {
+        if self.any_transition && s == self.step {
+            self.at_step += 1;
+        } else {
+            self.at_step = 1;
+        }
+        self.any_transition = true;
+        self.step = s;
+        if s == self.last_tick + self.config.h {
+            self.timed_tick(s, tick_seconds);
         }
     }
 

@@ -15,6 +15,8 @@
 //! floating-point drift. Floating sums (rewards, φ) are reset when a window of a key empties and
 //! recomputed from the ring every `recompute_every` ticks, so cancellation error cannot build up.
 
+use std::ops::Range;
+
 use rustc_hash::FxHashMap;
 use serde::{Deserialize, Serialize};
 
@@ -120,6 +122,21 @@ pub struct KeyDrift {
     pub visits: f64,
 }
 
+/// (key, next state) → (key slot, next-state slot) of a tabular session's live pairs: a cache in
+/// front of `key_index` and `next_index`, so that appending a transition of a pair already in
+/// the ring takes one hash look-up instead of two. It holds no state of its own: it is not
+/// serialized (after a restore it refills as transitions are appended, through the two tables)
+/// and not compared, and an entry leaves when its next-state slot is released, so every entry
+/// names the slots the two tables would give.
+#[derive(Clone, Debug, Default)]
+struct PairCache(FxHashMap<(u64, u32), (u32, u32)>);
+
+impl PartialEq for PairCache {
+    fn eq(&self, _: &PairCache) -> bool {
+        true
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Windows {
     /// φ row width (0 for tabular sessions).
@@ -158,6 +175,8 @@ pub struct Windows {
     free_clusters: Vec<u32>,
     /// Σn_c·S_c per key slot: `2·width` values, R then O.
     phi_nc_sums: Vec<f64>,
+    #[serde(skip)]
+    pairs: PairCache,
 }
 
 const INITIAL_ROWS: usize = 1024;
@@ -195,6 +214,7 @@ impl Windows {
             cluster_phi: Vec::new(),
             free_clusters: Vec::new(),
             phi_nc_sums: Vec::new(),
+            pairs: PairCache::default(),
         }
     }
 
@@ -233,7 +253,8 @@ impl Windows {
             + 8 * self.phi_sums.capacity() as u64;
         let nexts = (self.next_accs.capacity() * std::mem::size_of::<NextAcc>()) as u64
             + map(self.next_index.capacity(), 12)
-            + 4 * self.free_nexts.capacity() as u64;
+            + 4 * self.free_nexts.capacity() as u64
+            + map(self.pairs.0.capacity(), 24);
         let clusters = (self.cluster_accs.capacity() * std::mem::size_of::<ClusterAcc>()) as u64
             + map(self.cluster_index.capacity(), 24)
             + 8 * self.cluster_phi.capacity() as u64
@@ -352,8 +373,19 @@ impl Windows {
     /// Append a tabular transition (`next` < 2^32, checked by validation).
     pub fn push_tabular(&mut self, step: u64, key: u64, reward: f64, next: u64) {
         let row = self.reserve_row();
-        let k = self.intern_key(key);
-        let nx = self.intern_next(k, next);
+        let (k, nx) = match self.pairs.0.get(&(key, next as u32)) {
+            Some(&(k, nx)) => {
+                self.accs[k as usize].refs += 1;
+                self.next_accs[nx as usize].refs += 1;
+                (k, nx)
+            }
+            None => {
+                let k = self.intern_key(key);
+                let nx = self.intern_next(k, next);
+                self.pairs.0.insert((key, next as u32), (k, nx));
+                (k, nx)
+            }
+        };
         self.steps[row] = step;
         self.keys[row] = k;
         self.rewards[row] = reward;
@@ -536,6 +568,8 @@ impl Windows {
             if acc.refs == 0 {
                 self.next_index.remove(&acc.packed);
                 self.free_nexts.push(nx);
+                let next = acc.packed as u32;
+                self.pairs.0.remove(&(self.accs[k as usize].key, next));
             }
         }
         let acc = &mut self.accs[k as usize];
@@ -573,96 +607,73 @@ impl Windows {
         }
     }
 
+    /// The ring rows of the `n` entries from sequence number `from`, in order, as two contiguous
+    /// row ranges (the second is empty unless the entries wrap past the end of the columns).
+    #[inline]
+    fn row_ranges(&self, from: u64, n: u64) -> [Range<usize>; 2] {
+        let start = self.slot(from);
+        let n = n as usize;
+        let first = n.min(self.cap as usize - start);
+        [start..start + first, 0..n - first]
+    }
+
     /// [`Self::advance`] for a tabular session: the same moves in the same order, through
-    /// [`Self::add_tabular`], [`Self::move_tabular_to_old`] and [`Self::remove_tabular`]. Every
-    /// transition passes through here three times (into R, R → O, out of O), which made it the
-    /// largest entry of the ingest profile (docs/capacity.md, "Ingest hot path").
+    /// [`add_tabular`], [`move_tabular_to_old`] and [`remove_tabular`] (and the release of
+    /// [`Self::evict_head`], fused into the last pass). Every transition passes through here
+    /// three times (into R, R → O, out of O), which made it the largest entry of the ingest
+    /// profile (docs/capacity.md, "Ingest hot path"). Each pass walks the ring's columns as
+    /// slices ([`visit_rows`]), so a row costs no slot arithmetic and no bounds checks on them.
     fn advance_tabular(&mut self, t: u64, w1: u64) {
-        let t = t as i128;
-        let w1 = w1 as i128;
-        while self.in_r < self.tail {
-            let row = self.slot(self.in_r);
-            if self.steps[row] as i128 > t {
-                break;
-            }
-            self.add_tabular::<RECENT>(row);
-            self.in_r += 1;
+        // Into R: the pending transitions with step ≤ t.
+        let cols = (
+            &self.steps[..],
+            &self.keys[..],
+            &self.rewards[..],
+            &self.nexts[..],
+        );
+        let ranges = self.row_ranges(self.in_r, self.tail - self.in_r);
+        let (accs, next_accs) = (&mut self.accs, &mut self.next_accs);
+        self.in_r += visit_rows(cols, ranges, t, |k, r, nx| {
+            add_tabular::<RECENT>(&mut accs[k], &mut next_accs[nx], r)
+        });
+        // R → O: step ≤ t − w1 (none while t < w1, as steps are ≥ 0).
+        if let Some(limit) = t.checked_sub(w1) {
+            let ranges = self.row_ranges(self.in_o, self.in_r - self.in_o);
+            let (accs, next_accs) = (&mut self.accs, &mut self.next_accs);
+            self.in_o += visit_rows(cols, ranges, limit, |k, r, nx| {
+                move_tabular_to_old(&mut accs[k], &mut next_accs[nx], r)
+            });
         }
-        while self.in_o < self.in_r {
-            let row = self.slot(self.in_o);
-            if self.steps[row] as i128 > t - w1 {
-                break;
+        // Out of O and out of the ring: step ≤ t − 2·w1.
+        let Some(limit) = w1.checked_mul(2).and_then(|w2| t.checked_sub(w2)) else {
+            return;
+        };
+        let ranges = self.row_ranges(self.head, self.in_o - self.head);
+        let (accs, next_accs) = (&mut self.accs, &mut self.next_accs);
+        let (key_index, free_keys) = (&mut self.key_index, &mut self.free_keys);
+        let (next_index, free_nexts) = (&mut self.next_index, &mut self.free_nexts);
+        let pairs = &mut self.pairs.0;
+        let evicted = visit_rows(cols, ranges, limit, |k, r, nx| {
+            let (acc, nacc) = (&mut accs[k], &mut next_accs[nx]);
+            remove_tabular::<OLD>(acc, nacc, r);
+            // What `evict_head` does, in its order: the next-state slot, then the key's.
+            nacc.refs -= 1;
+            if nacc.refs == 0 {
+                next_index.remove(&nacc.packed);
+                free_nexts.push(nx as u32);
+                pairs.remove(&(acc.key, nacc.packed as u32));
             }
-            self.move_tabular_to_old(row);
-            self.in_o += 1;
-        }
-        while self.head < self.in_o {
-            let row = self.slot(self.head);
-            if self.steps[row] as i128 > t - 2 * w1 {
-                break;
+            acc.refs -= 1;
+            if acc.refs == 0 {
+                key_index.remove(&acc.key);
+                free_keys.push(k as u32);
             }
-            self.remove_tabular::<OLD>(row);
-            self.evict_head();
+        });
+        // head − base < cap before and at most cap rows left: one wrap, as `evict_head` does it.
+        self.head += evicted;
+        if self.head - self.base >= self.cap {
+            self.base += self.cap;
         }
-    }
-
-    /// [`Self::add`] of ring row `row` to window `W` of a tabular session: the same integer and
-    /// floating-point operations in the same order, without the φ and cluster branches and with
-    /// the window fixed at compile time.
-    #[inline(always)]
-    fn add_tabular<const W: usize>(&mut self, row: usize) {
-        let k = self.keys[row] as usize;
-        let r = self.rewards[row];
-        let nx = &mut self.next_accs[self.nexts[row] as usize];
-        let old = nx.c[W];
-        nx.c[W] += 1;
-        let other = nx.c[1 - W];
-        let acc = &mut self.accs[k];
-        acc.s2[2 * W] += 2 * old + 1;
-        acc.s2[1] += other;
-        acc.n[W] += 1;
-        acc.sum_r[W] += r;
-        acc.sum_rr[W] += r * r;
-    }
-
-    /// [`Self::remove_tabular`] from R then [`Self::add_tabular`] to O of ring row `row`, fused:
-    /// the same integer results and the same floating-point operations on each sum, with the
-    /// row's columns and accumulators looked up once instead of twice.
-    #[inline(always)]
-    fn move_tabular_to_old(&mut self, row: usize) {
-        let k = self.keys[row] as usize;
-        let r = self.rewards[row];
-        let nx = &mut self.next_accs[self.nexts[row] as usize];
-        let [c_r, c_o] = nx.c;
-        nx.c = [c_r - 1, c_o + 1];
-        let acc = &mut self.accs[k];
-        // Out of R (the other count is c_o), then into O (the other count is now c_r − 1).
-        // Σc_R·c_O ≥ c_R·c_O ≥ c_o while the row is in R, so the subtraction cannot wrap.
-        acc.s2[0] -= 2 * c_r - 1;
-        acc.s2[1] = acc.s2[1] - c_o + (c_r - 1);
-        acc.s2[2] += 2 * c_o + 1;
-        acc.n[RECENT] -= 1;
-        acc.release_reward(RECENT, r);
-        acc.n[OLD] += 1;
-        acc.sum_r[OLD] += r;
-        acc.sum_rr[OLD] += r * r;
-    }
-
-    /// [`Self::remove`] of ring row `row` from window `W` of a tabular session (see
-    /// [`Self::add_tabular`]); a window that empties has its sums reset to 0.
-    #[inline(always)]
-    fn remove_tabular<const W: usize>(&mut self, row: usize) {
-        let k = self.keys[row] as usize;
-        let r = self.rewards[row];
-        let nx = &mut self.next_accs[self.nexts[row] as usize];
-        let old = nx.c[W];
-        nx.c[W] -= 1;
-        let other = nx.c[1 - W];
-        let acc = &mut self.accs[k];
-        acc.s2[2 * W] -= 2 * old - 1;
-        acc.s2[1] -= other;
-        acc.n[W] -= 1;
-        acc.release_reward(W, r);
     }
 
     /// Recompute every floating sum from the ring (counts are exact integers and stay).
@@ -673,17 +684,35 @@ impl Windows {
             acc.sum_phi2 = [0.0; 2];
         }
         self.phi_sums.fill(0.0);
-        if !self.tabular {
-            self.phi_nc_sums.fill(0.0);
-            self.cluster_phi.fill(0.0);
-            for cl in &mut self.cluster_accs {
-                cl.s_r = 0.0;
+        if self.tabular {
+            // O's rows then R's, each in sequence order: every sum takes its rows in the order
+            // of the general loop below, which walks them in one pass.
+            let cols = (
+                &self.steps[..],
+                &self.keys[..],
+                &self.rewards[..],
+                &self.nexts[..],
+            );
+            for (w, from, to) in [(OLD, self.head, self.in_o), (RECENT, self.in_o, self.in_r)] {
+                let ranges = self.row_ranges(from, to - from);
+                let accs = &mut self.accs;
+                visit_rows(cols, ranges, u64::MAX, |k, r, _| {
+                    let acc = &mut accs[k];
+                    acc.sum_r[w] += r;
+                    acc.sum_rr[w] += r * r;
+                });
             }
-            for acc in &mut self.accs {
-                acc.sc2 = [0.0; 2];
-                acc.nc_sc = [0.0; 2];
-                acc.phi_sc2 = [0.0; 2];
-            }
+            return;
+        }
+        self.phi_nc_sums.fill(0.0);
+        self.cluster_phi.fill(0.0);
+        for cl in &mut self.cluster_accs {
+            cl.s_r = 0.0;
+        }
+        for acc in &mut self.accs {
+            acc.sc2 = [0.0; 2];
+            acc.nc_sc = [0.0; 2];
+            acc.phi_sc2 = [0.0; 2];
         }
         let width = self.width;
         for seq in self.head..self.in_r {
@@ -694,46 +723,41 @@ impl Windows {
             let acc = &mut self.accs[k];
             acc.sum_r[w] += r;
             acc.sum_rr[w] += r * r;
-            if !self.tabular {
-                let phi = &self.phi[row * width..(row + 1) * width];
-                let base = k * 2 * width + w * width;
-                let mut norm2 = 0.0;
-                for (s, &x) in self.phi_sums[base..base + width].iter_mut().zip(phi) {
-                    *s += x;
-                    norm2 += x * x;
-                }
-                self.accs[k].sum_phi2[w] += norm2;
-                let c =
-                    self.cluster_index[&(k as u32, w as u8, self.steps[row] / self.block_steps)];
-                self.cluster_accs[c as usize].s_r += r;
-                for (s, &x) in self.cluster_phi[c as usize * width..(c as usize + 1) * width]
-                    .iter_mut()
-                    .zip(phi)
-                {
-                    *s += x;
-                }
+            let phi = &self.phi[row * width..(row + 1) * width];
+            let base = k * 2 * width + w * width;
+            let mut norm2 = 0.0;
+            for (s, &x) in self.phi_sums[base..base + width].iter_mut().zip(phi) {
+                *s += x;
+                norm2 += x * x;
+            }
+            self.accs[k].sum_phi2[w] += norm2;
+            let c = self.cluster_index[&(k as u32, w as u8, self.steps[row] / self.block_steps)];
+            self.cluster_accs[c as usize].s_r += r;
+            for (s, &x) in self.cluster_phi[c as usize * width..(c as usize + 1) * width]
+                .iter_mut()
+                .zip(phi)
+            {
+                *s += x;
             }
         }
-        if !self.tabular {
-            // The key totals from the clusters, in a fixed (sorted) order.
-            let mut clusters: Vec<_> = self.cluster_index.iter().map(|(&id, &c)| (id, c)).collect();
-            clusters.sort_unstable();
-            for ((k, w, _), c) in clusters {
-                let (k, w, c) = (k as usize, w as usize, c as usize);
-                let cl = &self.cluster_accs[c];
-                let acc = &mut self.accs[k];
-                acc.sc2[w] += cl.s_r * cl.s_r;
-                acc.nc_sc[w] += cl.n as f64 * cl.s_r;
-                let sums = &self.cluster_phi[c * width..(c + 1) * width];
-                let nc = &mut self.phi_nc_sums
-                    [k * 2 * width + w * width..k * 2 * width + (w + 1) * width];
-                let mut s2 = 0.0;
-                for (ncs, &x) in nc.iter_mut().zip(sums) {
-                    s2 += x * x;
-                    *ncs += cl.n as f64 * x;
-                }
-                acc.phi_sc2[w] += s2;
+        // The key totals from the clusters, in a fixed (sorted) order.
+        let mut clusters: Vec<_> = self.cluster_index.iter().map(|(&id, &c)| (id, c)).collect();
+        clusters.sort_unstable();
+        for ((k, w, _), c) in clusters {
+            let (k, w, c) = (k as usize, w as usize, c as usize);
+            let cl = &self.cluster_accs[c];
+            let acc = &mut self.accs[k];
+            acc.sc2[w] += cl.s_r * cl.s_r;
+            acc.nc_sc[w] += cl.n as f64 * cl.s_r;
+            let sums = &self.cluster_phi[c * width..(c + 1) * width];
+            let nc =
+                &mut self.phi_nc_sums[k * 2 * width + w * width..k * 2 * width + (w + 1) * width];
+            let mut s2 = 0.0;
+            for (ncs, &x) in nc.iter_mut().zip(sums) {
+                s2 += x * x;
+                *ncs += cl.n as f64 * x;
             }
+            acc.phi_sc2[w] += s2;
         }
     }
 
@@ -925,6 +949,81 @@ impl Windows {
     }
 }
 
+/// Call `f(key slot, reward, next slot)` for the ring rows of `ranges` in order while their step
+/// is at most `limit`; returns how many rows it took. The columns are (steps, keys, rewards,
+/// next states), zipped as slices, so the loop has no bounds checks on them.
+#[inline(always)]
+fn visit_rows(
+    (steps, keys, rewards, nexts): (&[u64], &[u32], &[f64], &[u32]),
+    ranges: [Range<usize>; 2],
+    limit: u64,
+    mut f: impl FnMut(usize, f64, usize),
+) -> u64 {
+    let mut taken = 0;
+    for range in ranges {
+        let rows = steps[range.clone()]
+            .iter()
+            .zip(&keys[range.clone()])
+            .zip(&rewards[range.clone()])
+            .zip(&nexts[range]);
+        for (((&step, &k), &r), &nx) in rows {
+            if step > limit {
+                return taken;
+            }
+            f(k as usize, r, nx as usize);
+            taken += 1;
+        }
+    }
+    taken
+}
+
+/// [`Windows::add`] of a tabular row (reward `r`, its key's and its next state's accumulators)
+/// to window `W`: the same integer and floating-point operations in the same order, without the
+/// φ and cluster branches and with the window fixed at compile time.
+#[inline(always)]
+fn add_tabular<const W: usize>(acc: &mut KeyAcc, nx: &mut NextAcc, r: f64) {
+    let old = nx.c[W];
+    nx.c[W] += 1;
+    let other = nx.c[1 - W];
+    acc.s2[2 * W] += 2 * old + 1;
+    acc.s2[1] += other;
+    acc.n[W] += 1;
+    acc.sum_r[W] += r;
+    acc.sum_rr[W] += r * r;
+}
+
+/// [`remove_tabular`] from R then [`add_tabular`] to O of a tabular row, fused: the same integer
+/// results and the same floating-point operations on each sum, with the row's accumulators
+/// looked up once instead of twice.
+#[inline(always)]
+fn move_tabular_to_old(acc: &mut KeyAcc, nx: &mut NextAcc, r: f64) {
+    let [c_r, c_o] = nx.c;
+    nx.c = [c_r - 1, c_o + 1];
+    // Out of R (the other count is c_o), then into O (the other count is now c_r − 1).
+    // Σc_R·c_O ≥ c_R·c_O ≥ c_o while the row is in R, so the subtraction cannot wrap.
+    acc.s2[0] -= 2 * c_r - 1;
+    acc.s2[1] = acc.s2[1] - c_o + (c_r - 1);
+    acc.s2[2] += 2 * c_o + 1;
+    acc.n[RECENT] -= 1;
+    acc.release_reward(RECENT, r);
+    acc.n[OLD] += 1;
+    acc.sum_r[OLD] += r;
+    acc.sum_rr[OLD] += r * r;
+}
+
+/// [`Windows::remove`] of a tabular row from window `W` (see [`add_tabular`]); a window that
+/// empties has its sums reset to 0.
+#[inline(always)]
+fn remove_tabular<const W: usize>(acc: &mut KeyAcc, nx: &mut NextAcc, r: f64) {
+    let old = nx.c[W];
+    nx.c[W] -= 1;
+    let other = nx.c[1 - W];
+    acc.s2[2 * W] -= 2 * old - 1;
+    acc.s2[1] -= other;
+    acc.n[W] -= 1;
+    acc.release_reward(W, r);
+}
+
 impl KeyStats {
     /// The key's drift between the windows as the `drift_estimator` reads it.
     pub fn drift(&self, debiased: bool) -> KeyDrift {
@@ -1011,6 +1110,24 @@ mod tests {
         }
     }
 
+    /// The one-pass recomputation of a tabular session's floating sums, which
+    /// [`Windows::recompute_float_sums`] no longer takes (it walks O, then R).
+    fn recompute_generic(w: &mut Windows) {
+        for acc in &mut w.accs {
+            acc.sum_r = [0.0; 2];
+            acc.sum_rr = [0.0; 2];
+            acc.sum_phi2 = [0.0; 2];
+        }
+        for seq in w.head..w.in_r {
+            let win = if seq < w.in_o { OLD } else { RECENT };
+            let row = w.slot(seq);
+            let r = w.rewards[row];
+            let acc = &mut w.accs[w.keys[row] as usize];
+            acc.sum_r[win] += r;
+            acc.sum_rr[win] += r * r;
+        }
+    }
+
     #[test]
     fn tabular_key_stats_take_the_i128_formulas_bit_for_bit() {
         use rand::{Rng, SeedableRng};
@@ -1067,14 +1184,84 @@ mod tests {
             let t = step.max(tick * 50);
             fast.advance(t, 120);
             advance_generic(&mut generic, t, 120);
+            if tick % 5 == 0 {
+                fast.recompute_float_sums();
+                recompute_generic(&mut generic);
+            }
             step = t;
             assert_eq!(fast, generic, "tick {tick}");
+            assert_pairs_match_the_tables(&fast);
             for (a, b) in fast.accs.iter().zip(&generic.accs) {
                 assert_eq!(a.sum_r.map(f64::to_bits), b.sum_r.map(f64::to_bits));
                 assert_eq!(a.sum_rr.map(f64::to_bits), b.sum_rr.map(f64::to_bits));
             }
         }
         assert!(fast.live_keys() > 0);
+    }
+
+    /// Every entry of the pair cache names the slots that `key_index` and `next_index` give.
+    fn assert_pairs_match_the_tables(w: &Windows) {
+        for (&(key, next), &(k, nx)) in &w.pairs.0 {
+            assert_eq!(w.key_index.get(&key), Some(&k), "key {key}");
+            let packed = ((k as u64) << 32) | next as u64;
+            assert_eq!(
+                w.next_index.get(&packed),
+                Some(&nx),
+                "key {key} next {next}"
+            );
+        }
+    }
+
+    /// A session image restored mid-stream (its pair cache empty) goes on exactly as the live
+    /// windows do: the same slots, accumulators and bits, and the same image.
+    #[test]
+    fn restored_windows_go_on_as_the_live_ones_with_an_empty_pair_cache() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut live = Windows::new(true, 0, 1 << 20, 1);
+        let mut restored: Option<Windows> = None;
+        let mut step = 0u64;
+        for tick in 1..=80u64 {
+            let rows = rng.random_range(0..300u64);
+            for _ in 0..rows {
+                step += rng.random_range(0..2u64);
+                let (key, next) = (rng.random_range(0..25u64), rng.random_range(0..5u64));
+                let r = rng.random_range(-1.0..1.0f64);
+                live.push_tabular(step, key, r, next);
+                if let Some(w) = restored.as_mut() {
+                    w.push_tabular(step, key, r, next);
+                }
+            }
+            let t = step.max(tick * 40);
+            live.advance(t, 100);
+            if tick % 7 == 0 {
+                live.recompute_float_sums();
+            }
+            if let Some(w) = restored.as_mut() {
+                w.advance(t, 100);
+                if tick % 7 == 0 {
+                    w.recompute_float_sums();
+                }
+            }
+            step = t;
+            if tick == 30 {
+                let mut image = Vec::new();
+                ciborium::into_writer(&live, &mut image).unwrap();
+                let back: Windows = ciborium::from_reader(&image[..]).unwrap();
+                assert!(back.pairs.0.is_empty());
+                restored = Some(back);
+            }
+            assert_pairs_match_the_tables(&live);
+            if let Some(w) = &restored {
+                assert_pairs_match_the_tables(w);
+                assert_eq!(w, &live, "tick {tick}");
+                let (mut a, mut b) = (Vec::new(), Vec::new());
+                ciborium::into_writer(w, &mut a).unwrap();
+                ciborium::into_writer(&live, &mut b).unwrap();
+                assert_eq!(a, b, "tick {tick}");
+            }
+        }
+        assert!(live.live_keys() > 0 && !live.pairs.0.is_empty());
     }
 
     #[test]
