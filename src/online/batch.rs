@@ -197,6 +197,7 @@ fn parse_actions(
 /// Validate steps and number them; checks monotonicity, the session's step, the per-step cap
 /// and the tick budget.
 fn steps(t: Option<Vec<u64>>, n: usize, pos: Position, config: &SessionConfig) -> Result<Vec<u64>> {
+    let sent = t.is_some();
     let steps = match t {
         Some(t) => {
             check_len("t", t.len(), n)?;
@@ -246,6 +247,10 @@ fn steps(t: Option<Vec<u64>>, n: usize, pos: Position, config: &SessionConfig) -
         }
     }
     let cap = config.transitions_per_step;
+    if !sent && cap >= 1 {
+        // Numbered after the session's step: every step is new and holds one transition.
+        return Ok(steps);
+    }
     let (mut current, mut count) = (pos.step, if pos.any_transition { pos.at_step } else { 0 });
     for (i, &s) in steps.iter().enumerate() {
         if s == current {
@@ -274,8 +279,16 @@ pub fn prepare(
     pos: Position,
 ) -> Result<Prepared> {
     let n = batch.r.len();
-    for (i, &r) in batch.r.iter().enumerate() {
-        check_number(|| format!("r[{i}]"), "reward", r)?;
+    // One pass without branches (NaN and ±∞ fail `|r| ≤ MAX` too); the checks that name the
+    // first bad reward only when there is one.
+    let rewards_ok = batch
+        .r
+        .iter()
+        .fold(true, |ok, &r| ok & (r.abs() <= MAX_ABS_VALUE));
+    if !rewards_ok {
+        for (i, &r) in batch.r.iter().enumerate() {
+            check_number(|| format!("r[{i}]"), "reward", r)?;
+        }
     }
     match &config.features {
         Features::Tabular(tab) => {

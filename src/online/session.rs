@@ -477,12 +477,41 @@ impl Session {
         let mut tick_seconds = Vec::new();
         let width = self.encoder.as_ref().map_or(0, |e| e.spec.phi_dim());
         if self.encoder.is_none() {
-            // Tabular: the columns zipped, so the loop indexes none of them.
-            let rows = p.steps.iter().zip(&p.keys).zip(&p.rewards).zip(&p.nexts);
-            for (((&s, &key), &r), &next) in rows {
-                self.before_row(s, &mut tick_seconds);
-                self.windows.push_tabular(s, key, r, next);
-                self.after_row(s, &mut tick_seconds);
+            // Tabular: the rows between two ticks in one run, appended together. Steps do not
+            // decrease (validation), so a run is the rows before the next tick's step and, when
+            // there is one, the first at that step; the ticks fall where the row-by-row loop
+            // below evaluates them.
+            let h = self.config.h;
+            let mut i = 0;
+            while i < p.len() {
+                self.before_row(p.steps[i], &mut tick_seconds);
+                let tick = self.last_tick + h;
+                let mut j = i + p.steps[i..].partition_point(|&s| s < tick);
+                let closes = j < p.len() && p.steps[j] == tick;
+                if closes {
+                    j += 1;
+                }
+                let steps = &p.steps[i..j];
+                self.windows.push_tabular_rows(
+                    steps,
+                    &p.keys[i..j],
+                    &p.rewards[i..j],
+                    &p.nexts[i..j],
+                );
+                // The step and the transitions at it, as `after_row` leaves them row by row.
+                let last = steps[steps.len() - 1];
+                let at_last = (steps.len() - steps.partition_point(|&s| s < last)) as u64;
+                if at_last == steps.len() as u64 && self.any_transition && self.step == last {
+                    self.at_step += at_last;
+                } else {
+                    self.at_step = at_last;
+                }
+                self.any_transition = true;
+                self.step = last;
+                if closes {
+                    self.timed_tick(tick, &mut tick_seconds);
+                }
+                i = j;
             }
         } else {
             for i in 0..p.len() {

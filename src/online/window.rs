@@ -370,27 +370,68 @@ impl Windows {
         self.slot(self.tail)
     }
 
-    /// Append a tabular transition (`next` < 2^32, checked by validation).
-    pub fn push_tabular(&mut self, step: u64, key: u64, reward: f64, next: u64) {
-        let row = self.reserve_row();
-        let (k, nx) = match self.pairs.0.get(&(key, next as u32)) {
+    /// The key slot and next-state slot of a tabular transition (`next` < 2^32), each with one
+    /// more reference: from the pair cache when the pair is live, else through the two tables.
+    #[inline(always)]
+    fn intern_pair(&mut self, key: u64, next: u64) -> (u32, u32) {
+        match self.pairs.0.get(&(key, next as u32)) {
             Some(&(k, nx)) => {
                 self.accs[k as usize].refs += 1;
                 self.next_accs[nx as usize].refs += 1;
                 (k, nx)
             }
-            None => {
-                let k = self.intern_key(key);
-                let nx = self.intern_next(k, next);
-                self.pairs.0.insert((key, next as u32), (k, nx));
-                (k, nx)
-            }
-        };
+            None => self.intern_pair_slow(key, next),
+        }
+    }
+
+    #[inline(never)]
+    fn intern_pair_slow(&mut self, key: u64, next: u64) -> (u32, u32) {
+        let k = self.intern_key(key);
+        let nx = self.intern_next(k, next);
+        self.pairs.0.insert((key, next as u32), (k, nx));
+        (k, nx)
+    }
+
+    /// Append a tabular transition (`next` < 2^32, checked by validation).
+    pub fn push_tabular(&mut self, step: u64, key: u64, reward: f64, next: u64) {
+        let row = self.reserve_row();
+        let (k, nx) = self.intern_pair(key, next);
         self.steps[row] = step;
         self.keys[row] = k;
         self.rewards[row] = reward;
         self.nexts[row] = nx;
         self.tail += 1;
+    }
+
+    /// Append tabular transitions (equal-length columns), as [`Self::push_tabular`] does one
+    /// after the other: the ring grows to the same size (it grows while the rows do not fit,
+    /// which is when the pushes one by one would grow it), the rows land in the same places and
+    /// take their slots in the same order. Steps and rewards are copied as slices.
+    pub fn push_tabular_rows(
+        &mut self,
+        steps: &[u64],
+        keys: &[u64],
+        rewards: &[f64],
+        nexts: &[u64],
+    ) {
+        let n = steps.len();
+        assert!(keys.len() == n && rewards.len() == n && nexts.len() == n);
+        while self.tail - self.head + n as u64 > self.cap {
+            self.grow();
+        }
+        let mut at = 0;
+        for range in self.row_ranges(self.tail, n as u64) {
+            let m = range.len();
+            self.steps[range.clone()].copy_from_slice(&steps[at..at + m]);
+            self.rewards[range.clone()].copy_from_slice(&rewards[at..at + m]);
+            for (row, (&key, &next)) in range.zip(keys[at..at + m].iter().zip(&nexts[at..at + m])) {
+                let (k, nx) = self.intern_pair(key, next);
+                self.keys[row] = k;
+                self.nexts[row] = nx;
+            }
+            at += m;
+        }
+        self.tail += n as u64;
     }
 
     /// Append a vector transition with its (already mapped) φ row.
