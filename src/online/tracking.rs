@@ -34,6 +34,7 @@
 
 use std::collections::BTreeMap;
 
+use rustc_hash::FxHashMap;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -233,6 +234,21 @@ pub struct Tracker {
     pub noise_defined: u64,
     /// Each key's pooled reward variance when it was first eligible.
     pub reference: BTreeMap<u64, f64>,
+    /// The entries of `reference` read since the tracker was made or restored, in a hash map
+    /// (a B-tree search per eligible key per tick was a visible part of the tick's cost). It
+    /// holds nothing `reference` does not (entries are only ever added, to both), so it is not
+    /// serialized and not compared.
+    #[serde(skip)]
+    seen: SeenReferences,
+}
+
+#[derive(Clone, Debug, Default)]
+struct SeenReferences(FxHashMap<u64, f64>);
+
+impl PartialEq for SeenReferences {
+    fn eq(&self, _: &SeenReferences) -> bool {
+        true
+    }
 }
 
 fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
@@ -314,13 +330,20 @@ impl Tracker {
                 continue;
             }
             let pooled = ((st.n_r - 1.0) * st.var_r + (st.n_o - 1.0) * st.var_o) / dof;
-            let r = match self.reference.get(&st.key) {
+            let r = match self.seen.0.get(&st.key) {
                 Some(&r) => r,
-                None if self.reference.len() < MAX_REFERENCE_KEYS => {
-                    self.reference.insert(st.key, pooled);
-                    pooled
-                }
-                None => continue,
+                None => match self.reference.get(&st.key) {
+                    Some(&r) => {
+                        self.seen.0.insert(st.key, r);
+                        r
+                    }
+                    None if self.reference.len() < MAX_REFERENCE_KEYS => {
+                        self.reference.insert(st.key, pooled);
+                        self.seen.0.insert(st.key, pooled);
+                        pooled
+                    }
+                    None => continue,
+                },
             };
             let w = st.n_r + st.n_o;
             let m = st.mean_r.abs().max(st.mean_o.abs());
@@ -342,9 +365,10 @@ impl Tracker {
         })
     }
 
-    /// Bytes held beyond the struct itself (the reference map, ~48 bytes an entry).
+    /// Bytes held beyond the struct itself (the reference map, ~48 bytes an entry, and the hash
+    /// map of the entries read: 16 bytes and a control byte a slot).
     pub fn heap_bytes(&self) -> u64 {
-        48 * self.reference.len() as u64
+        48 * self.reference.len() as u64 + 17 * self.seen.0.capacity() as u64
     }
 }
 
@@ -548,6 +572,36 @@ mod tests {
                 .abs()
                 < 1e-12
         );
+    }
+
+    /// A tracker restored from its image (the hash map of references read left empty) reads the
+    /// same signal, bit for bit, as the one that went on.
+    #[test]
+    fn a_restored_tracker_reads_the_same_noise_ratio() {
+        let c = SessionConfig::resolve(&serde_json::from_str(r#"{"preset":"tracking"}"#).unwrap())
+            .unwrap();
+        let mut live = Tracker::default();
+        live.update(&[keyed(1, 1.0), keyed(2, 3.0)], &c, 0);
+        live.update(&[keyed(2, 5.0), keyed(3, 0.5)], &c, 0);
+        let mut image = Vec::new();
+        ciborium::into_writer(&live, &mut image).unwrap();
+        let mut back: Tracker = ciborium::from_reader(&image[..]).unwrap();
+        assert!(back.seen.0.is_empty());
+        assert_eq!(back, live);
+        for keys in [
+            vec![keyed(1, 2.0), keyed(3, 1.5), keyed(4, 7.0)],
+            vec![keyed(4, 1.0), keyed(2, 9.0), keyed(1, 0.25)],
+        ] {
+            let a = live.update(&keys, &c, 0).clone();
+            let b = back.update(&keys, &c, 0).clone();
+            assert_eq!(
+                a.noise_ratio.map(f64::to_bits),
+                b.noise_ratio.map(f64::to_bits)
+            );
+            assert_eq!(a, b);
+            assert_eq!(back.reference, live.reference);
+        }
+        assert_eq!(live.reference.len(), 4);
     }
 
     #[test]
