@@ -124,16 +124,133 @@ pub struct KeyDrift {
 
 /// (key, next state) → (key slot, next-state slot) of a tabular session's live pairs: a cache in
 /// front of `key_index` and `next_index`, so that appending a transition of a pair already in
-/// the ring takes one hash look-up instead of two. It holds no state of its own: it is not
+/// the ring takes one look-up instead of two. It holds no state of its own: it is not
 /// serialized (after a restore it refills as transitions are appended, through the two tables)
 /// and not compared, and an entry leaves when its next-state slot is released, so every entry
 /// names the slots the two tables would give.
+///
+/// An open-addressing table with linear probing and backward-shift deletion, at most half
+/// full: a hit costs a multiplication and, mostly, one entry's compare (a general hash map's
+/// probe cost about three times that, and appending was a third of the domain ingest).
 #[derive(Clone, Debug, Default)]
-struct PairCache(FxHashMap<(u64, u32), (u32, u32)>);
+struct PairCache {
+    /// A power-of-two number of entries (none before the first pair).
+    entries: Vec<PairEntry>,
+    /// 64 − log2(entries), the shift that takes a hash to its home entry.
+    shift: u32,
+    len: usize,
+}
+
+#[derive(Clone, Copy, Debug, Default)]
+struct PairEntry {
+    key: u64,
+    /// The next state + 1; 0 marks a free entry.
+    tag: u64,
+    slots: (u32, u32),
+}
 
 impl PartialEq for PairCache {
     fn eq(&self, _: &PairCache) -> bool {
         true
+    }
+}
+
+impl PairCache {
+    /// The home entry of (key, next) (entries must not be empty): Fibonacci hashing of a mix of
+    /// both, so the high bits depend on every input bit.
+    #[inline(always)]
+    fn home(&self, key: u64, next: u64) -> usize {
+        let h = (key.rotate_left(26) ^ next).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        ((h ^ (h >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9) >> self.shift) as usize
+    }
+
+    #[inline(always)]
+    fn get(&self, key: u64, next: u64) -> Option<(u32, u32)> {
+        if self.entries.is_empty() {
+            return None;
+        }
+        let mask = self.entries.len() - 1;
+        let tag = next + 1;
+        let mut i = self.home(key, next);
+        loop {
+            let e = &self.entries[i];
+            if e.tag == tag && e.key == key {
+                return Some(e.slots);
+            }
+            if e.tag == 0 {
+                return None;
+            }
+            i = (i + 1) & mask;
+        }
+    }
+
+    /// Add a pair that is not in the table.
+    fn insert(&mut self, key: u64, next: u64, slots: (u32, u32)) {
+        if 2 * (self.len + 1) > self.entries.len() {
+            let cap = (2 * self.entries.len()).max(64);
+            let old = std::mem::replace(&mut self.entries, vec![PairEntry::default(); cap]);
+            self.shift = 64 - cap.trailing_zeros();
+            for e in old.into_iter().filter(|e| e.tag != 0) {
+                self.place(e);
+            }
+        }
+        self.place(PairEntry {
+            key,
+            tag: next + 1,
+            slots,
+        });
+        self.len += 1;
+    }
+
+    fn place(&mut self, e: PairEntry) {
+        let mask = self.entries.len() - 1;
+        let mut i = self.home(e.key, e.tag - 1);
+        while self.entries[i].tag != 0 {
+            i = (i + 1) & mask;
+        }
+        self.entries[i] = e;
+    }
+
+    /// Drop the pair if it is there, shifting the entries after it back so that no probe
+    /// sequence is cut.
+    fn remove(&mut self, key: u64, next: u64) {
+        if self.entries.is_empty() {
+            return;
+        }
+        let mask = self.entries.len() - 1;
+        let tag = next + 1;
+        let mut hole = self.home(key, next);
+        loop {
+            let e = &self.entries[hole];
+            if e.tag == 0 {
+                return;
+            }
+            if e.tag == tag && e.key == key {
+                break;
+            }
+            hole = (hole + 1) & mask;
+        }
+        let mut j = hole;
+        loop {
+            j = (j + 1) & mask;
+            let e = self.entries[j];
+            if e.tag == 0 {
+                break;
+            }
+            // The entry at j may move to the hole when the hole lies on its probe sequence,
+            // i.e. cyclically in [home, j).
+            let home = self.home(e.key, e.tag - 1);
+            if hole.wrapping_sub(home) & mask < j.wrapping_sub(home) & mask {
+                self.entries[hole] = e;
+                hole = j;
+            }
+        }
+        self.entries[hole] = PairEntry::default();
+        self.len -= 1;
+    }
+
+    fn heap_bytes(&self) -> u64 {
+        (self.entries.capacity() * std::mem::size_of::<PairEntry>()) as u64
     }
 }
 
@@ -254,7 +371,7 @@ impl Windows {
         let nexts = (self.next_accs.capacity() * std::mem::size_of::<NextAcc>()) as u64
             + map(self.next_index.capacity(), 12)
             + 4 * self.free_nexts.capacity() as u64
-            + map(self.pairs.0.capacity(), 24);
+            + self.pairs.heap_bytes();
         let clusters = (self.cluster_accs.capacity() * std::mem::size_of::<ClusterAcc>()) as u64
             + map(self.cluster_index.capacity(), 24)
             + 8 * self.cluster_phi.capacity() as u64
@@ -374,8 +491,8 @@ impl Windows {
     /// more reference: from the pair cache when the pair is live, else through the two tables.
     #[inline(always)]
     fn intern_pair(&mut self, key: u64, next: u64) -> (u32, u32) {
-        match self.pairs.0.get(&(key, next as u32)) {
-            Some(&(k, nx)) => {
+        match self.pairs.get(key, next) {
+            Some((k, nx)) => {
                 self.accs[k as usize].refs += 1;
                 self.next_accs[nx as usize].refs += 1;
                 (k, nx)
@@ -388,7 +505,7 @@ impl Windows {
     fn intern_pair_slow(&mut self, key: u64, next: u64) -> (u32, u32) {
         let k = self.intern_key(key);
         let nx = self.intern_next(k, next);
-        self.pairs.0.insert((key, next as u32), (k, nx));
+        self.pairs.insert(key, next, (k, nx));
         (k, nx)
     }
 
@@ -609,8 +726,8 @@ impl Windows {
             if acc.refs == 0 {
                 self.next_index.remove(&acc.packed);
                 self.free_nexts.push(nx);
-                let next = acc.packed as u32;
-                self.pairs.0.remove(&(self.accs[k as usize].key, next));
+                let next = acc.packed & 0xffff_ffff;
+                self.pairs.remove(self.accs[k as usize].key, next);
             }
         }
         let acc = &mut self.accs[k as usize];
@@ -673,14 +790,14 @@ impl Windows {
             &self.nexts[..],
         );
         let ranges = self.row_ranges(self.in_r, self.tail - self.in_r);
-        let (accs, next_accs) = (&mut self.accs, &mut self.next_accs);
+        let (accs, next_accs) = (&mut self.accs[..], &mut self.next_accs[..]);
         self.in_r += visit_rows(cols, ranges, t, |k, r, nx| {
             add_tabular::<RECENT>(&mut accs[k], &mut next_accs[nx], r)
         });
         // R → O: step ≤ t − w1 (none while t < w1, as steps are ≥ 0).
         if let Some(limit) = t.checked_sub(w1) {
             let ranges = self.row_ranges(self.in_o, self.in_r - self.in_o);
-            let (accs, next_accs) = (&mut self.accs, &mut self.next_accs);
+            let (accs, next_accs) = (&mut self.accs[..], &mut self.next_accs[..]);
             self.in_o += visit_rows(cols, ranges, limit, |k, r, nx| {
                 move_tabular_to_old(&mut accs[k], &mut next_accs[nx], r)
             });
@@ -690,10 +807,10 @@ impl Windows {
             return;
         };
         let ranges = self.row_ranges(self.head, self.in_o - self.head);
-        let (accs, next_accs) = (&mut self.accs, &mut self.next_accs);
+        let (accs, next_accs) = (&mut self.accs[..], &mut self.next_accs[..]);
         let (key_index, free_keys) = (&mut self.key_index, &mut self.free_keys);
         let (next_index, free_nexts) = (&mut self.next_index, &mut self.free_nexts);
-        let pairs = &mut self.pairs.0;
+        let pairs = &mut self.pairs;
         let evicted = visit_rows(cols, ranges, limit, |k, r, nx| {
             let (acc, nacc) = (&mut accs[k], &mut next_accs[nx]);
             remove_tabular::<OLD>(acc, nacc, r);
@@ -702,7 +819,7 @@ impl Windows {
             if nacc.refs == 0 {
                 next_index.remove(&nacc.packed);
                 free_nexts.push(nx as u32);
-                pairs.remove(&(acc.key, nacc.packed as u32));
+                pairs.remove(acc.key, nacc.packed & 0xffff_ffff);
             }
             acc.refs -= 1;
             if acc.refs == 0 {
@@ -736,7 +853,7 @@ impl Windows {
             );
             for (w, from, to) in [(OLD, self.head, self.in_o), (RECENT, self.in_o, self.in_r)] {
                 let ranges = self.row_ranges(from, to - from);
-                let accs = &mut self.accs;
+                let accs = &mut self.accs[..];
                 visit_rows(cols, ranges, u64::MAX, |k, r, _| {
                     let acc = &mut accs[k];
                     acc.sum_r[w] += r;
@@ -1242,15 +1359,53 @@ mod tests {
 
     /// Every entry of the pair cache names the slots that `key_index` and `next_index` give.
     fn assert_pairs_match_the_tables(w: &Windows) {
-        for (&(key, next), &(k, nx)) in &w.pairs.0 {
+        let live = w.pairs.entries.iter().filter(|e| e.tag != 0);
+        assert_eq!(live.clone().count(), w.pairs.len);
+        for &PairEntry { key, tag, slots } in live {
+            let (next, (k, nx)) = (tag - 1, slots);
+            assert_eq!(w.pairs.get(key, next), Some(slots), "key {key} next {next}");
             assert_eq!(w.key_index.get(&key), Some(&k), "key {key}");
-            let packed = ((k as u64) << 32) | next as u64;
+            let packed = ((k as u64) << 32) | next;
             assert_eq!(
                 w.next_index.get(&packed),
                 Some(&nx),
                 "key {key} next {next}"
             );
         }
+    }
+
+    /// The pair table against a plain map, through inserts and removals that make long
+    /// clusters (and wrap around the end of the entries) and through growth.
+    #[test]
+    fn the_pair_table_agrees_with_a_map() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut table = PairCache::default();
+        let mut model = std::collections::HashMap::new();
+        for round in 0..20_000u32 {
+            let (key, next) = (rng.random_range(0..60u64) << 32, rng.random_range(0..12u64));
+            if model.contains_key(&(key, next)) {
+                if rng.random_bool(0.6) {
+                    table.remove(key, next);
+                    model.remove(&(key, next));
+                }
+            } else if rng.random_bool(0.5) {
+                table.insert(key, next, (round, round + 1));
+                model.insert((key, next), (round, round + 1));
+            } else {
+                table.remove(key, next);
+            }
+            if round % 97 == 0 {
+                assert_eq!(table.len, model.len());
+                for key in 0..60u64 {
+                    for next in 0..12u64 {
+                        let key = key << 32;
+                        assert_eq!(table.get(key, next), model.get(&(key, next)).copied());
+                    }
+                }
+            }
+        }
+        assert!(table.len > 100);
     }
 
     /// A session image restored mid-stream (its pair cache empty) goes on exactly as the live
@@ -1289,7 +1444,7 @@ mod tests {
                 let mut image = Vec::new();
                 ciborium::into_writer(&live, &mut image).unwrap();
                 let back: Windows = ciborium::from_reader(&image[..]).unwrap();
-                assert!(back.pairs.0.is_empty());
+                assert_eq!(back.pairs.len, 0);
                 restored = Some(back);
             }
             assert_pairs_match_the_tables(&live);
@@ -1302,7 +1457,7 @@ mod tests {
                 assert_eq!(a, b, "tick {tick}");
             }
         }
-        assert!(live.live_keys() > 0 && !live.pairs.0.is_empty());
+        assert!(live.live_keys() > 0 && live.pairs.len > 0);
     }
 
     #[test]
