@@ -33,7 +33,8 @@ for stage in \
     "domain ingest (validation + apply)|htsched::online::session::Session::ingest" \
     "  validation|htsched::online::batch::prepare" \
     "  apply|htsched::online::session::Session::apply" \
-    "    append to the ring|htsched::online::window::Windows::push_tabular" \
+    "    append to the ring (row by row)|htsched::online::window::Windows::push_tabular" \
+    "    append to the ring (runs between ticks)|htsched::online::window::Windows::push_tabular_rows" \
     "    tick work|htsched::online::session::Session::timed_tick" \
     "      windows advance|htsched::online::window::Windows::advance"; do
     name=${stage%%|*} fn=${stage#*|}

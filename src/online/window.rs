@@ -156,12 +156,13 @@ impl PartialEq for PairCache {
 }
 
 impl PairCache {
-    /// The home entry of (key, next) (entries must not be empty): Fibonacci hashing of a mix of
-    /// both, so the high bits depend on every input bit.
+    /// The home entry of (key, next) (entries must not be empty): the key multiplied through,
+    /// the next state mixed in, and Fibonacci hashing of that, so every input bit reaches the
+    /// high bits that pick the entry.
     #[inline(always)]
     fn home(&self, key: u64, next: u64) -> usize {
-        let h = (key.rotate_left(26) ^ next).wrapping_mul(0x9e37_79b9_7f4a_7c15);
-        ((h ^ (h >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9) >> self.shift) as usize
+        let h = key.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ next;
+        (h.wrapping_mul(0xbf58_476d_1ce4_e5b9) >> self.shift) as usize
     }
 
     #[inline(always)]
@@ -509,6 +510,29 @@ impl Windows {
         (k, nx)
     }
 
+    /// The slots of the leading rows of `keys`/`nexts` whose pairs are in the cache (each with
+    /// one more reference), written to the ring's key and next-state columns from row `row` on;
+    /// returns how many rows it took. The columns and accumulators are slices here, so the loop
+    /// keeps their pointers in registers and checks no column bounds.
+    #[inline(always)]
+    fn push_cached_pairs(&mut self, row: usize, keys: &[u64], nexts: &[u64]) -> usize {
+        let pairs = &self.pairs;
+        let (accs, next_accs) = (&mut self.accs[..], &mut self.next_accs[..]);
+        let slots = self.keys[row..].iter_mut().zip(&mut self.nexts[row..]);
+        let mut taken = 0;
+        for ((key_slot, next_slot), (&key, &next)) in slots.zip(keys.iter().zip(nexts)) {
+            let Some((k, nx)) = pairs.get(key, next) else {
+                break;
+            };
+            accs[k as usize].refs += 1;
+            next_accs[nx as usize].refs += 1;
+            *key_slot = k;
+            *next_slot = nx;
+            taken += 1;
+        }
+        taken
+    }
+
     /// Append a tabular transition (`next` < 2^32, checked by validation).
     pub fn push_tabular(&mut self, step: u64, key: u64, reward: f64, next: u64) {
         let row = self.reserve_row();
@@ -541,10 +565,16 @@ impl Windows {
             let m = range.len();
             self.steps[range.clone()].copy_from_slice(&steps[at..at + m]);
             self.rewards[range.clone()].copy_from_slice(&rewards[at..at + m]);
-            for (row, (&key, &next)) in range.zip(keys[at..at + m].iter().zip(&nexts[at..at + m])) {
-                let (k, nx) = self.intern_pair(key, next);
-                self.keys[row] = k;
-                self.nexts[row] = nx;
+            let (keys, nexts) = (&keys[at..at + m], &nexts[at..at + m]);
+            let mut i = 0;
+            while i < m {
+                i += self.push_cached_pairs(range.start + i, &keys[i..], &nexts[i..]);
+                if i < m {
+                    let (k, nx) = self.intern_pair_slow(keys[i], nexts[i]);
+                    self.keys[range.start + i] = k;
+                    self.nexts[range.start + i] = nx;
+                    i += 1;
+                }
             }
             at += m;
         }
