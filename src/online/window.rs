@@ -1414,7 +1414,8 @@ mod tests {
         let mut model = std::collections::HashMap::new();
         for round in 0..20_000u32 {
             let (key, next) = (rng.random_range(0..60u64) << 32, rng.random_range(0..12u64));
-            if model.contains_key(&(key, next)) {
+            let present = model.contains_key(&(key, next));
+            if present {
                 if rng.random_bool(0.6) {
                     table.remove(key, next);
                     model.remove(&(key, next));
@@ -1488,6 +1489,43 @@ mod tests {
             }
         }
         assert!(live.live_keys() > 0 && live.pairs.len > 0);
+    }
+
+    /// Runs appended with `push_tabular_rows` leave the ring exactly as row-by-row appends do:
+    /// the same growth (from the first 1,024 rows up to a capacity that is not a power of two),
+    /// wrap-around, slots and accumulators.
+    #[test]
+    fn appending_runs_is_appending_rows_one_by_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let (mut rows, mut runs) = (
+            Windows::new(true, 0, 3_000, 1),
+            Windows::new(true, 0, 3_000, 1),
+        );
+        let mut step = 0u64;
+        for tick in 1..=120u64 {
+            let n = rng.random_range(0..900usize);
+            let mut cols = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            for _ in 0..n {
+                step += rng.random_range(0..2u64);
+                cols.0.push(step);
+                cols.1.push(rng.random_range(0..40u64));
+                cols.2.push(rng.random_range(-1.0..1.0f64));
+                cols.3.push(rng.random_range(0..7u64));
+            }
+            for i in 0..n {
+                rows.push_tabular(cols.0[i], cols.1[i], cols.2[i], cols.3[i]);
+            }
+            runs.push_tabular_rows(&cols.0, &cols.1, &cols.2, &cols.3);
+            assert_eq!(rows, runs, "tick {tick}");
+            let t = step.max(tick * 200);
+            rows.advance(t, 500);
+            runs.advance(t, 500);
+            step = t;
+            assert_eq!(rows, runs, "tick {tick}");
+            assert_pairs_match_the_tables(&runs);
+        }
+        assert!(runs.cap > 1024 && runs.base > 0);
     }
 
     #[test]
