@@ -314,19 +314,31 @@ pub fn prepare(
             check_len("s_next", s_next.len(), n)?;
             let n_states = tab.n_states.unwrap_or(1 << 32);
             let n_actions = tab.n_actions.unwrap_or(1 << 32);
-            let Actions::Ids(a) = parse_actions(a, n, None, n_actions)? else {
-                unreachable!("integer actions requested")
-            };
-            for (name, col) in [("s", &s), ("s_next", &s_next)] {
-                for (i, &id) in col.iter().enumerate() {
-                    if id >= n_states {
-                        return Err(bad(
-                            format!("{name}[{i}]"),
-                            format!("state id {id} is out of range (must be < {n_states})"),
-                        ));
+            // The common case in one pass without branches: integer actions and every id in
+            // range, where the checks that name the bad element could not fail.
+            let in_range = matches!(&a, ActionColumn::Ids(ids) if ids.len() == n
+            && s.iter().zip(&s_next).zip(ids).fold(true, |ok, ((&s, &x), &a)| {
+                ok & (s < n_states) & (x < n_states) & (a < n_actions)
+            }));
+            let a = match a {
+                ActionColumn::Ids(ids) if in_range => ids,
+                a => {
+                    let Actions::Ids(a) = parse_actions(a, n, None, n_actions)? else {
+                        unreachable!("integer actions requested")
+                    };
+                    for (name, col) in [("s", &s), ("s_next", &s_next)] {
+                        for (i, &id) in col.iter().enumerate() {
+                            if id >= n_states {
+                                return Err(bad(
+                                    format!("{name}[{i}]"),
+                                    format!("state id {id} is out of range (must be < {n_states})"),
+                                ));
+                            }
+                        }
                     }
+                    a
                 }
-            }
+            };
             let steps = steps(batch.t, n, pos, config)?;
             let keys = s.iter().zip(&a).map(|(&s, &a)| (s << 32) | a).collect();
             Ok(Prepared {

@@ -958,7 +958,9 @@ impl Windows {
         min_samples: u64,
         stamp: u64,
     ) -> Vec<u32> {
-        let mut out = Vec::new();
+        // At most one entry per candidate and per live key: no growth on the way.
+        let candidates = positions.map_or(self.recent_len(), |ps| ps.len() as u64);
+        let mut out = Vec::with_capacity(candidates.min(self.live_keys()) as usize);
         let mut visit = |this: &mut Windows, seq: u64| {
             let k = this.keys[this.slot(seq)];
             let acc = &mut this.accs[k as usize];
