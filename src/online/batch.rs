@@ -316,10 +316,15 @@ pub fn prepare(
             let n_actions = tab.n_actions.unwrap_or(1 << 32);
             // The common case in one pass without branches: integer actions and every id in
             // range, where the checks that name the bad element could not fail.
-            let in_range = matches!(&a, ActionColumn::Ids(ids) if ids.len() == n
-            && s.iter().zip(&s_next).zip(ids).fold(true, |ok, ((&s, &x), &a)| {
-                ok & (s < n_states) & (x < n_states) & (a < n_actions)
-            }));
+            let in_range = match &a {
+                ActionColumn::Ids(ids) if ids.len() == n => {
+                    let rows = s.iter().zip(&s_next).zip(ids);
+                    rows.fold(true, |ok, ((&s, &x), &a)| {
+                        ok & (s < n_states) & (x < n_states) & (a < n_actions)
+                    })
+                }
+                _ => false,
+            };
             let a = match a {
                 ActionColumn::Ids(ids) if in_range => ids,
                 a => {
@@ -447,4 +452,81 @@ fn prepare_vector(
         nexts: Vec::new(),
         phi,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn field(batch: TransitionBatch) -> String {
+        let config = SessionConfig::resolve(
+            &serde_json::from_str(r#"{"features": {"tabular": {"n_states": 5, "n_actions": 2}}}"#)
+                .unwrap(),
+        )
+        .unwrap();
+        let pos = Position {
+            step: 0,
+            at_step: 0,
+            any_transition: false,
+            last_tick: 0,
+        };
+        match prepare(batch, &config, None, pos) {
+            Err(OnlineError::InvalidInput { field, .. }) => field,
+            other => panic!("expected a refusal, got {other:?}"),
+        }
+    }
+
+    fn batch(s: &[u64], a: &[u64], s_next: &[u64]) -> TransitionBatch {
+        TransitionBatch {
+            s: Some(s.to_vec()),
+            a: Some(ActionColumn::Ids(a.to_vec())),
+            r: vec![0.5; s.len()],
+            s_next: Some(s_next.to_vec()),
+            ..TransitionBatch::default()
+        }
+    }
+
+    /// Out-of-range ids are named as the per-column checks name them (actions, then states,
+    /// then next states, each at its first bad row), whatever the one-pass check saw first.
+    #[test]
+    fn the_first_bad_id_is_named_in_column_order() {
+        assert_eq!(field(batch(&[0, 9, 1], &[0, 1, 2], &[7, 0, 0])), "a[2]");
+        assert_eq!(field(batch(&[0, 9, 1], &[0, 1, 1], &[7, 0, 0])), "s[1]");
+        assert_eq!(
+            field(batch(&[0, 1, 1], &[0, 1, 1], &[0, 7, 8])),
+            "s_next[1]"
+        );
+        assert_eq!(field(batch(&[0, 1], &[0, 1, 1], &[0, 1])), "a");
+        let mut b = batch(&[0, 1, 1], &[0, 1, 1], &[0, 7, 8]);
+        b.r[2] = f64::NAN;
+        assert_eq!(field(b), "r[2]");
+        let mut b = batch(&[0, 1, 1], &[0, 1, 1], &[0, 1, 1]);
+        b.r[1] = -2e100;
+        assert_eq!(field(b), "r[1]");
+    }
+
+    #[test]
+    fn a_batch_in_range_is_prepared() {
+        let config = SessionConfig::resolve(
+            &serde_json::from_str(r#"{"features": {"tabular": {"n_states": 5, "n_actions": 2}}}"#)
+                .unwrap(),
+        )
+        .unwrap();
+        let pos = Position {
+            step: 7,
+            at_step: 1,
+            any_transition: true,
+            last_tick: 0,
+        };
+        let p = prepare(
+            batch(&[0, 4, 1], &[1, 0, 1], &[4, 1, 0]),
+            &config,
+            None,
+            pos,
+        )
+        .unwrap();
+        assert_eq!(p.steps, [8, 9, 10]);
+        assert_eq!(p.keys, [1, 4 << 32, (1 << 32) | 1]);
+        assert_eq!(p.nexts, [4, 1, 0]);
+    }
 }
