@@ -197,6 +197,7 @@ fn parse_actions(
 /// Validate steps and number them; checks monotonicity, the session's step, the per-step cap
 /// and the tick budget.
 fn steps(t: Option<Vec<u64>>, n: usize, pos: Position, config: &SessionConfig) -> Result<Vec<u64>> {
+    let sent = t.is_some();
     let steps = match t {
         Some(t) => {
             check_len("t", t.len(), n)?;
@@ -246,6 +247,10 @@ fn steps(t: Option<Vec<u64>>, n: usize, pos: Position, config: &SessionConfig) -
         }
     }
     let cap = config.transitions_per_step;
+    if !sent && cap >= 1 {
+        // Numbered after the session's step: every step is new and holds one transition.
+        return Ok(steps);
+    }
     let (mut current, mut count) = (pos.step, if pos.any_transition { pos.at_step } else { 0 });
     for (i, &s) in steps.iter().enumerate() {
         if s == current {
@@ -274,8 +279,16 @@ pub fn prepare(
     pos: Position,
 ) -> Result<Prepared> {
     let n = batch.r.len();
-    for (i, &r) in batch.r.iter().enumerate() {
-        check_number(|| format!("r[{i}]"), "reward", r)?;
+    // One pass without branches (NaN and ±∞ fail `|r| ≤ MAX` too); the checks that name the
+    // first bad reward only when there is one.
+    let rewards_ok = batch
+        .r
+        .iter()
+        .fold(true, |ok, &r| ok & (r.abs() <= MAX_ABS_VALUE));
+    if !rewards_ok {
+        for (i, &r) in batch.r.iter().enumerate() {
+            check_number(|| format!("r[{i}]"), "reward", r)?;
+        }
     }
     match &config.features {
         Features::Tabular(tab) => {
@@ -301,19 +314,36 @@ pub fn prepare(
             check_len("s_next", s_next.len(), n)?;
             let n_states = tab.n_states.unwrap_or(1 << 32);
             let n_actions = tab.n_actions.unwrap_or(1 << 32);
-            let Actions::Ids(a) = parse_actions(a, n, None, n_actions)? else {
-                unreachable!("integer actions requested")
-            };
-            for (name, col) in [("s", &s), ("s_next", &s_next)] {
-                for (i, &id) in col.iter().enumerate() {
-                    if id >= n_states {
-                        return Err(bad(
-                            format!("{name}[{i}]"),
-                            format!("state id {id} is out of range (must be < {n_states})"),
-                        ));
-                    }
+            // The common case in one pass without branches: integer actions and every id in
+            // range, where the checks that name the bad element could not fail.
+            let in_range = match &a {
+                ActionColumn::Ids(ids) if ids.len() == n => {
+                    let rows = s.iter().zip(&s_next).zip(ids);
+                    rows.fold(true, |ok, ((&s, &x), &a)| {
+                        ok & (s < n_states) & (x < n_states) & (a < n_actions)
+                    })
                 }
-            }
+                _ => false,
+            };
+            let a = match a {
+                ActionColumn::Ids(ids) if in_range => ids,
+                a => {
+                    let Actions::Ids(a) = parse_actions(a, n, None, n_actions)? else {
+                        unreachable!("integer actions requested")
+                    };
+                    for (name, col) in [("s", &s), ("s_next", &s_next)] {
+                        for (i, &id) in col.iter().enumerate() {
+                            if id >= n_states {
+                                return Err(bad(
+                                    format!("{name}[{i}]"),
+                                    format!("state id {id} is out of range (must be < {n_states})"),
+                                ));
+                            }
+                        }
+                    }
+                    a
+                }
+            };
             let steps = steps(batch.t, n, pos, config)?;
             let keys = s.iter().zip(&a).map(|(&s, &a)| (s << 32) | a).collect();
             Ok(Prepared {
@@ -422,4 +452,81 @@ fn prepare_vector(
         nexts: Vec::new(),
         phi,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn field(batch: TransitionBatch) -> String {
+        let config = SessionConfig::resolve(
+            &serde_json::from_str(r#"{"features": {"tabular": {"n_states": 5, "n_actions": 2}}}"#)
+                .unwrap(),
+        )
+        .unwrap();
+        let pos = Position {
+            step: 0,
+            at_step: 0,
+            any_transition: false,
+            last_tick: 0,
+        };
+        match prepare(batch, &config, None, pos) {
+            Err(OnlineError::InvalidInput { field, .. }) => field,
+            other => panic!("expected a refusal, got {other:?}"),
+        }
+    }
+
+    fn batch(s: &[u64], a: &[u64], s_next: &[u64]) -> TransitionBatch {
+        TransitionBatch {
+            s: Some(s.to_vec()),
+            a: Some(ActionColumn::Ids(a.to_vec())),
+            r: vec![0.5; s.len()],
+            s_next: Some(s_next.to_vec()),
+            ..TransitionBatch::default()
+        }
+    }
+
+    /// Out-of-range ids are named as the per-column checks name them (actions, then states,
+    /// then next states, each at its first bad row), whatever the one-pass check saw first.
+    #[test]
+    fn the_first_bad_id_is_named_in_column_order() {
+        assert_eq!(field(batch(&[0, 9, 1], &[0, 1, 2], &[7, 0, 0])), "a[2]");
+        assert_eq!(field(batch(&[0, 9, 1], &[0, 1, 1], &[7, 0, 0])), "s[1]");
+        assert_eq!(
+            field(batch(&[0, 1, 1], &[0, 1, 1], &[0, 7, 8])),
+            "s_next[1]"
+        );
+        assert_eq!(field(batch(&[0, 1], &[0, 1, 1], &[0, 1])), "a");
+        let mut b = batch(&[0, 1, 1], &[0, 1, 1], &[0, 7, 8]);
+        b.r[2] = f64::NAN;
+        assert_eq!(field(b), "r[2]");
+        let mut b = batch(&[0, 1, 1], &[0, 1, 1], &[0, 1, 1]);
+        b.r[1] = -2e100;
+        assert_eq!(field(b), "r[1]");
+    }
+
+    #[test]
+    fn a_batch_in_range_is_prepared() {
+        let config = SessionConfig::resolve(
+            &serde_json::from_str(r#"{"features": {"tabular": {"n_states": 5, "n_actions": 2}}}"#)
+                .unwrap(),
+        )
+        .unwrap();
+        let pos = Position {
+            step: 7,
+            at_step: 1,
+            any_transition: true,
+            last_tick: 0,
+        };
+        let p = prepare(
+            batch(&[0, 4, 1], &[1, 0, 1], &[4, 1, 0]),
+            &config,
+            None,
+            pos,
+        )
+        .unwrap();
+        assert_eq!(p.steps, [8, 9, 10]);
+        assert_eq!(p.keys, [1, 4 << 32, (1 << 32) | 1]);
+        assert_eq!(p.nexts, [4, 1, 0]);
+    }
 }

@@ -475,35 +475,51 @@ impl Session {
     fn apply(&mut self, p: Prepared) -> IngestOutcome {
         let (ticks0, updates0, holds0) = (self.ticks_total, self.updates_total, self.holds_total);
         let mut tick_seconds = Vec::new();
-        let h = self.config.h;
         let width = self.encoder.as_ref().map_or(0, |e| e.spec.phi_dim());
-        for i in 0..p.len() {
-            let s = p.steps[i];
-            // Every tick strictly before this step closes now.
-            while self.last_tick + h < s {
-                let t = self.last_tick + h;
-                self.timed_tick(t, &mut tick_seconds);
-            }
-            if self.encoder.is_none() {
-                self.windows
-                    .push_tabular(s, p.keys[i], p.rewards[i], p.nexts[i]);
-            } else {
-                self.windows.push_vector(
-                    s,
-                    p.keys[i],
-                    p.rewards[i],
-                    &p.phi[i * width..(i + 1) * width],
+        if self.encoder.is_none() {
+            // Tabular: the rows between two ticks in one run, appended together. Steps do not
+            // decrease (validation), so a run is the rows before the next tick's step and, when
+            // there is one, the first at that step; the ticks fall where the row-by-row loop
+            // below evaluates them.
+            let h = self.config.h;
+            let mut i = 0;
+            while i < p.len() {
+                self.before_row(p.steps[i], &mut tick_seconds);
+                let tick = self.last_tick + h;
+                let mut j = i + p.steps[i..].partition_point(|&s| s < tick);
+                let closes = j < p.len() && p.steps[j] == tick;
+                if closes {
+                    j += 1;
+                }
+                let steps = &p.steps[i..j];
+                self.windows.push_tabular_rows(
+                    steps,
+                    &p.keys[i..j],
+                    &p.rewards[i..j],
+                    &p.nexts[i..j],
                 );
+                // The step and the transitions at it, as `after_row` leaves them row by row.
+                let last = steps[steps.len() - 1];
+                let at_last = (steps.len() - steps.partition_point(|&s| s < last)) as u64;
+                if at_last == steps.len() as u64 && self.any_transition && self.step == last {
+                    self.at_step += at_last;
+                } else {
+                    self.at_step = at_last;
+                }
+                self.any_transition = true;
+                self.step = last;
+                if closes {
+                    self.timed_tick(tick, &mut tick_seconds);
+                }
+                i = j;
             }
-            if self.any_transition && s == self.step {
-                self.at_step += 1;
-            } else {
-                self.at_step = 1;
-            }
-            self.any_transition = true;
-            self.step = s;
-            if s == self.last_tick + h {
-                self.timed_tick(s, &mut tick_seconds);
+        } else {
+            for i in 0..p.len() {
+                let s = p.steps[i];
+                self.before_row(s, &mut tick_seconds);
+                let phi = &p.phi[i * width..(i + 1) * width];
+                self.windows.push_vector(s, p.keys[i], p.rewards[i], phi);
+                self.after_row(s, &mut tick_seconds);
             }
         }
         self.transitions_total += p.len() as u64;
@@ -519,6 +535,32 @@ impl Session {
             snapshot: None,
             tick_seconds,
             lsn: 0,
+        }
+    }
+
+    /// Before a transition of step `s` is appended: every tick strictly before `s` closes now.
+    #[inline(always)]
+    fn before_row(&mut self, s: u64, tick_seconds: &mut Vec<f64>) {
+        let h = self.config.h;
+        while self.last_tick + h < s {
+            let t = self.last_tick + h;
+            self.timed_tick(t, tick_seconds);
+        }
+    }
+
+    /// After a transition of step `s` was appended: the session's step, and the tick `s` closes
+    /// when it is one.
+    #[inline(always)]
+    fn after_row(&mut self, s: u64, tick_seconds: &mut Vec<f64>) {
+        if self.any_transition && s == self.step {
+            self.at_step += 1;
+        } else {
+            self.at_step = 1;
+        }
+        self.any_transition = true;
+        self.step = s;
+        if s == self.last_tick + self.config.h {
+            self.timed_tick(s, tick_seconds);
         }
     }
 
