@@ -12,6 +12,9 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::online::error::{OnlineError, Result};
+use crate::online::session::Session;
+use crate::online::tracking::Tracker;
+use crate::online::window::Windows;
 
 /// Largest `w1` accepted: keeps step arithmetic and the window caps far from overflow.
 pub const MAX_W1: u64 = 100_000_000;
@@ -499,24 +502,6 @@ fn dim_ok(field: &str, d: usize) -> Result<()> {
     Ok(())
 }
 
-/// Bytes one stored transition takes in the window ring, by features.
-pub(crate) fn ring_row_bytes(features: &Features) -> u64 {
-    // step (8) + key slot (4) + reward (8) + next-state slot (4) or φ row.
-    match features {
-        Features::Tabular(_) => 24,
-        Features::Vector(v) => 20 + 8 * v.phi_dim() as u64,
-    }
-}
-
-/// Bytes of one key's accumulators (worst case every transition has its own key).
-pub(crate) fn key_bytes(features: &Features) -> u64 {
-    // KeyAcc + hash-map entry; tabular adds one next-state slot and its map entry.
-    match features {
-        Features::Tabular(_) => 96 + 24 + 32 + 24,
-        Features::Vector(v) => 96 + 24 + 16 * v.phi_dim() as u64,
-    }
-}
-
 impl SessionConfig {
     /// Apply the preset, then explicit fields, then validate (naming the field on failure).
     pub fn resolve(input: &SessionConfigInput) -> crate::online::Result<Self> {
@@ -836,8 +821,11 @@ impl SessionConfig {
         (2 * self.w1 + self.h) * self.transitions_per_step
     }
 
-    /// Estimated bytes of state this session can hold at full windows, for the per-session cap.
-    /// Worst case: every stored transition has its own key. History is counted by the store.
+    /// An upper bound of the bytes this session's state can grow to (`memory_bytes` in its
+    /// detail), reserved at creation: full windows in which every stored transition has its
+    /// own key and (tabular) its own next state, unless the declared `n_states` and
+    /// `n_actions` allow fewer, and the tracking signal's reference variances for every key it
+    /// may remember. History is counted by the store.
     pub fn memory_estimate_bytes(&self) -> u64 {
         let rows = self.window_capacity();
         // Fixed matrices: the random-feature map and the simhash projections.
@@ -857,11 +845,29 @@ impl SessionConfig {
             }
             Features::Tabular(_) => 0,
         };
-        // The ring grows by doubling but never past `window_capacity` rows.
-        let ring = rows * ring_row_bytes(&self.features);
-        let keys = rows * key_bytes(&self.features);
+        // How many keys and (key, next state) pairs can be live at once, and how many keys the
+        // tracking signal may ever see eligible.
+        let (tabular, width, key_space, pair_space) = match &self.features {
+            Features::Tabular(t) => match (t.n_states, t.n_actions) {
+                (Some(s), Some(a)) => {
+                    let keys = s.saturating_mul(a);
+                    (true, 0, keys, keys.saturating_mul(s))
+                }
+                _ => (true, 0, u64::MAX, u64::MAX),
+            },
+            Features::Vector(v) => (false, v.phi_dim(), u64::MAX, u64::MAX),
+        };
+        let windows = Windows::memory_bound(
+            tabular,
+            width,
+            rows,
+            rows.min(key_space),
+            rows.min(pair_space),
+        );
+        let tracker = Tracker::heap_bytes_bound(key_space);
         let curvature_lag = (self.w2 / self.h + 2) * 16;
-        ring + keys + fixed + curvature_lag + 4096
+        let session = std::mem::size_of::<Session>() as u64;
+        windows + tracker + fixed + curvature_lag + session + 4096
     }
 }
 
@@ -1038,10 +1044,13 @@ mod tests {
     fn the_memory_estimate_grows_with_the_window_and_the_feature_dim() {
         let small = SessionConfig::resolve(&input(r#"{"w1":100,"h":100}"#)).unwrap();
         let big = SessionConfig::resolve(&input(r#"{"w1":10000,"h":100}"#)).unwrap();
-        // Capacities 300 and 20,100 rows: the estimate is dominated by the rows.
-        assert!(big.memory_estimate_bytes() > 25 * small.memory_estimate_bytes());
+        // Capacities 300 and 20,100 rows: each row more is at least a ring row and a key's
+        // accumulators (the tracking signal's references are the same bound for both).
+        let per_row = 24 + std::mem::size_of::<crate::online::window::KeyAcc>() as u64;
+        assert!(big.memory_estimate_bytes() - small.memory_estimate_bytes() > 19_800 * per_row);
         let vec = SessionConfig::resolve(&input(r#"{"features":{"vector":{"dim":64}}}"#)).unwrap();
         let tab = SessionConfig::resolve(&SessionConfigInput::default()).unwrap();
-        assert!(vec.memory_estimate_bytes() > 5 * tab.memory_estimate_bytes());
+        // The φ ring alone: 11,000 rows of 64 doubles.
+        assert!(vec.memory_estimate_bytes() - tab.memory_estimate_bytes() > 11_000 * 64 * 8);
     }
 }

@@ -870,3 +870,103 @@ mod tests {
         assert!(d.memory_bytes > 0);
     }
 }
+
+#[cfg(test)]
+mod reservation_tests {
+    use super::*;
+    use serde_json::json;
+
+    /// Stream `batches` batches of 2,000 transitions from `row(i) -> (s or key, a, next)` and
+    /// return the largest `memory_bytes` seen next to the session's reservation.
+    fn worst_against_reserved(
+        config: serde_json::Value,
+        vector: bool,
+        batches: u64,
+        row: impl Fn(u64) -> (u64, u64, u64),
+    ) -> (u64, u64) {
+        let store = SessionStore::new(StoreLimits {
+            max_sessions: 10,
+            max_session_bytes: u64::MAX,
+            max_labels: 4,
+            max_label_bytes: 32,
+            max_total_session_bytes: u64::MAX,
+        });
+        let session = store
+            .create("", create_body(json!({"config": config})))
+            .unwrap();
+        let reserved = store.reserved_bytes();
+        let mut worst = 0;
+        for b in 0..batches {
+            let rows: Vec<_> = (b * 2_000..(b + 1) * 2_000).map(|i| (row(i), i)).collect();
+            let r: Vec<f64> = rows.iter().map(|&(_, i)| ((i * 31) % 17) as f64).collect();
+            let a: Vec<u64> = rows.iter().map(|&((_, a, _), _)| a).collect();
+            let body = if vector {
+                let key: Vec<u64> = rows.iter().map(|&((k, _, _), _)| k).collect();
+                let phi: Vec<[f64; 2]> =
+                    rows.iter().map(|&((_, _, x), _)| [x as f64, 1.0]).collect();
+                json!({"key": key, "a": a, "r": r, "phi_next": phi})
+            } else {
+                let s: Vec<u64> = rows.iter().map(|&((s, _, _), _)| s).collect();
+                let x: Vec<u64> = rows.iter().map(|&((_, _, x), _)| x).collect();
+                json!({"s": s, "a": a, "r": r, "s_next": x})
+            };
+            session
+                .ingest(serde_json::from_value(body).unwrap())
+                .unwrap();
+            worst = worst.max(session.detail().memory_bytes);
+        }
+        (worst, reserved)
+    }
+
+    /// The reservation is an upper bound of what a session holds, on the streams that make it
+    /// largest: every transition its own key and next state (default windows), every key of a
+    /// declared key space eligible (the tracking signal's references fill), and a vector
+    /// session whose every transition is its own key and cluster.
+    #[test]
+    fn a_session_never_holds_more_than_it_reserved() {
+        let cases: [(
+            &str,
+            serde_json::Value,
+            bool,
+            u64,
+            fn(u64) -> (u64, u64, u64),
+        ); 4] = [
+            (
+                "distinct keys, default windows",
+                json!({}),
+                false,
+                12,
+                |i| (i, 0, i),
+            ),
+            (
+                "distinct keys, small windows",
+                json!({"w1": 200, "w2": 600, "h": 50}),
+                false,
+                6,
+                |i| (i, 0, i % 1000),
+            ),
+            (
+                "a declared key space, every key eligible",
+                json!({"w1": 2000, "w2": 6000, "h": 500, "preset": "tracking",
+                       "features": {"tabular": {"n_states": 200, "n_actions": 4}}}),
+                false,
+                12,
+                |i| ((i % 800) / 4, i % 4, (i * 7) % 200),
+            ),
+            (
+                "a vector session, distinct keys",
+                json!({"w1": 500, "w2": 1500, "h": 100, "features": {"vector": {"dim": 2}}}),
+                true,
+                6,
+                |i| (i, i % 3, i % 97),
+            ),
+        ];
+        for (name, config, vector, batches, row) in cases {
+            let (worst, reserved) = worst_against_reserved(config, vector, batches, row);
+            assert!(
+                worst <= reserved,
+                "{name}: held {worst} bytes, reserved {reserved}"
+            );
+        }
+    }
+}

@@ -232,23 +232,19 @@ pub struct Tracker {
     pub defined: u64,
     /// Ticks at which the noise ratio was defined.
     pub noise_defined: u64,
-    /// Each key's pooled reward variance when it was first eligible.
-    pub reference: BTreeMap<u64, f64>,
-    /// The entries of `reference` read since the tracker was made or restored, in a hash map
-    /// (a B-tree search per eligible key per tick was a visible part of the tick's cost). It
-    /// holds nothing `reference` does not (entries are only ever added, to both), so it is not
-    /// serialized and not compared.
-    #[serde(skip)]
-    seen: SeenReferences,
+    /// Each key's pooled reward variance when it was first eligible. A hash map (a B-tree
+    /// search per eligible key per tick was a visible part of the tick's cost), written in key
+    /// order, so a session image is the same bytes as when this was a `BTreeMap`.
+    #[serde(serialize_with = "in_key_order")]
+    pub reference: FxHashMap<u64, f64>,
 }
 
-#[derive(Clone, Debug, Default)]
-struct SeenReferences(FxHashMap<u64, f64>);
-
-impl PartialEq for SeenReferences {
-    fn eq(&self, _: &SeenReferences) -> bool {
-        true
-    }
+fn in_key_order<S: serde::Serializer>(
+    map: &FxHashMap<u64, f64>,
+    out: S,
+) -> Result<S::Ok, S::Error> {
+    let sorted: BTreeMap<u64, f64> = map.iter().map(|(&k, &v)| (k, v)).collect();
+    sorted.serialize(out)
 }
 
 fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
@@ -330,20 +326,13 @@ impl Tracker {
                 continue;
             }
             let pooled = ((st.n_r - 1.0) * st.var_r + (st.n_o - 1.0) * st.var_o) / dof;
-            let r = match self.seen.0.get(&st.key) {
+            let r = match self.reference.get(&st.key) {
                 Some(&r) => r,
-                None => match self.reference.get(&st.key) {
-                    Some(&r) => {
-                        self.seen.0.insert(st.key, r);
-                        r
-                    }
-                    None if self.reference.len() < MAX_REFERENCE_KEYS => {
-                        self.reference.insert(st.key, pooled);
-                        self.seen.0.insert(st.key, pooled);
-                        pooled
-                    }
-                    None => continue,
-                },
+                None if self.reference.len() < MAX_REFERENCE_KEYS => {
+                    self.reference.insert(st.key, pooled);
+                    pooled
+                }
+                None => continue,
             };
             let w = st.n_r + st.n_o;
             let m = st.mean_r.abs().max(st.mean_o.abs());
@@ -365,10 +354,23 @@ impl Tracker {
         })
     }
 
-    /// Bytes held beyond the struct itself (the reference map, ~48 bytes an entry, and the hash
-    /// map of the entries read: 16 bytes and a control byte a slot).
+    /// Bytes held beyond the struct itself: the reference map, 16 bytes and a control byte a
+    /// slot.
     pub fn heap_bytes(&self) -> u64 {
-        48 * self.reference.len() as u64 + 17 * self.seen.0.capacity() as u64
+        17 * self.reference.capacity() as u64
+    }
+
+    /// An upper bound of [`Self::heap_bytes`] when at most `keys` keys can become eligible:
+    /// the capacity of the power-of-two bucket count the map's largest count needs.
+    pub fn heap_bytes_bound(keys: u64) -> u64 {
+        let n = keys.clamp(1, MAX_REFERENCE_KEYS as u64);
+        let buckets = (n * 8).div_ceil(7).next_power_of_two().max(4);
+        let capacity = if buckets < 8 {
+            buckets - 1
+        } else {
+            buckets / 8 * 7
+        };
+        17 * capacity
     }
 }
 
@@ -575,7 +577,7 @@ mod tests {
     }
 
     /// A tracker restored from its image (the hash map of references read left empty) reads the
-    /// same signal, bit for bit, as the one that went on.
+    /// same signal, bit for bit, as the one that went on, and writes the same image.
     #[test]
     fn a_restored_tracker_reads_the_same_noise_ratio() {
         let c = SessionConfig::resolve(&serde_json::from_str(r#"{"preset":"tracking"}"#).unwrap())
@@ -586,8 +588,10 @@ mod tests {
         let mut image = Vec::new();
         ciborium::into_writer(&live, &mut image).unwrap();
         let mut back: Tracker = ciborium::from_reader(&image[..]).unwrap();
-        assert!(back.seen.0.is_empty());
         assert_eq!(back, live);
+        let mut again = Vec::new();
+        ciborium::into_writer(&back, &mut again).unwrap();
+        assert_eq!(again, image);
         for keys in [
             vec![keyed(1, 2.0), keyed(3, 1.5), keyed(4, 7.0)],
             vec![keyed(4, 1.0), keyed(2, 9.0), keyed(1, 0.25)],
@@ -602,6 +606,56 @@ mod tests {
             assert_eq!(back.reference, live.reference);
         }
         assert_eq!(live.reference.len(), 4);
+    }
+
+    /// The reference map never holds more than its bound, at any count up to the cap.
+    #[test]
+    fn references_stay_within_their_bound() {
+        let mut t = Tracker::default();
+        for k in 0..MAX_REFERENCE_KEYS as u64 {
+            t.reference.insert(k * 0x9e37_79b9, 1.0);
+            let n = k + 1;
+            assert!(t.heap_bytes() <= Tracker::heap_bytes_bound(n), "{n} keys");
+        }
+        assert_eq!(
+            Tracker::heap_bytes_bound(u64::MAX),
+            Tracker::heap_bytes_bound(MAX_REFERENCE_KEYS as u64)
+        );
+    }
+
+    /// The reference map is written in key order whatever order its keys came in: the image is
+    /// the one a `BTreeMap` gave before it was a hash map.
+    #[test]
+    fn references_are_written_in_key_order() {
+        let (mut a, mut b) = (Tracker::default(), Tracker::default());
+        let keys: Vec<u64> = (0..500).map(|i| (i * 7919) % 1009).collect();
+        for &k in &keys {
+            a.reference.insert(k, k as f64 / 3.0);
+        }
+        for &k in keys.iter().rev() {
+            b.reference.insert(k, k as f64 / 3.0);
+        }
+        let image = |t: &Tracker| {
+            let mut out = Vec::new();
+            ciborium::into_writer(t, &mut out).unwrap();
+            out
+        };
+        assert_eq!(image(&a), image(&b));
+        let value: ciborium::Value = ciborium::from_reader(&image(&a)[..]).unwrap();
+        let fields = value.into_map().unwrap();
+        let (_, reference) = fields
+            .into_iter()
+            .find(|(k, _)| k.as_text() == Some("reference"))
+            .unwrap();
+        let written: Vec<u64> = reference
+            .into_map()
+            .unwrap()
+            .into_iter()
+            .map(|(k, _)| u64::try_from(k.into_integer().unwrap()).unwrap())
+            .collect();
+        let mut sorted = keys.clone();
+        sorted.sort_unstable();
+        assert_eq!(written, sorted);
     }
 
     #[test]

@@ -381,6 +381,48 @@ impl Windows {
         ring + keys + nexts + clusters
     }
 
+    /// An upper bound of [`Self::memory_bytes`] for windows of at most `rows` transitions that
+    /// hold at most `keys` keys and (tabular) `pairs` (key, next state) pairs at once: the ring
+    /// at `rows` (it never grows past them); a table grown by pushing at the power of two at or
+    /// above its largest count (a `Vec` doubles from 4); a hash map at the capacity of the
+    /// power-of-two bucket count its largest count needs (7/8 of the buckets); the pair table
+    /// at the power of two above twice its pairs (it is at most half full); and for vector
+    /// sessions one cluster a transition. A test holds it against worst-case streams.
+    pub fn memory_bound(tabular: bool, width: usize, rows: u64, keys: u64, pairs: u64) -> u64 {
+        let width = width as u64;
+        let grown = |n: u64, bytes: u64| n.max(4).next_power_of_two() * bytes;
+        let map = |n: u64, entry: u64| {
+            let buckets = (n.max(1) * 8).div_ceil(7).next_power_of_two().max(4);
+            let capacity = if buckets < 8 {
+                buckets - 1
+            } else {
+                buckets / 8 * 7
+            };
+            capacity * (entry + 1)
+        };
+        let ring = rows * (8 + 4 + 8) + if tabular { 4 * rows } else { 8 * width * rows };
+        // φ sums are extended by 2·width a key: at most twice their largest length.
+        let key_tables = grown(keys, std::mem::size_of::<KeyAcc>() as u64)
+            + map(keys, 12)
+            + grown(keys, 4)
+            + 2 * (2 * width * keys) * 8;
+        if tabular {
+            let pair_entries = (2 * pairs + 2).next_power_of_two().max(64);
+            let next_tables = grown(pairs, std::mem::size_of::<NextAcc>() as u64)
+                + map(pairs, 12)
+                + grown(pairs, 4)
+                + pair_entries * std::mem::size_of::<PairEntry>() as u64;
+            return ring + key_tables + next_tables;
+        }
+        let clusters = rows;
+        let cluster_tables = grown(clusters, std::mem::size_of::<ClusterAcc>() as u64)
+            + map(clusters, 24)
+            + 2 * (clusters * width) * 8
+            + grown(clusters, 4)
+            + 2 * (2 * width * keys) * 8;
+        ring + key_tables + cluster_tables
+    }
+
     #[inline]
     fn slot(&self, seq: u64) -> usize {
         // Invariant: head − base < cap and tail − head ≤ cap, so one subtraction wraps.
