@@ -918,19 +918,23 @@ mod reservation_tests {
         (worst, reserved)
     }
 
+    /// A worst-case stream: its name, the session config, whether it is a vector session, how
+    /// many batches, and each row's (state or key, action, next state).
+    type Case = (
+        &'static str,
+        serde_json::Value,
+        bool,
+        u64,
+        fn(u64) -> (u64, u64, u64),
+    );
+
     /// The reservation is an upper bound of what a session holds, on the streams that make it
     /// largest: every transition its own key and next state (default windows), every key of a
     /// declared key space eligible (the tracking signal's references fill), and a vector
     /// session whose every transition is its own key and cluster.
     #[test]
     fn a_session_never_holds_more_than_it_reserved() {
-        let cases: [(
-            &str,
-            serde_json::Value,
-            bool,
-            u64,
-            fn(u64) -> (u64, u64, u64),
-        ); 4] = [
+        let cases: [Case; 4] = [
             (
                 "distinct keys, default windows",
                 json!({}),
