@@ -458,19 +458,23 @@ fn prepare_vector(
 mod tests {
     use super::*;
 
-    fn field(batch: TransitionBatch) -> String {
-        let config = SessionConfig::resolve(
+    /// A tabular session of 5 states and 2 actions.
+    fn config() -> SessionConfig {
+        SessionConfig::resolve(
             &serde_json::from_str(r#"{"features": {"tabular": {"n_states": 5, "n_actions": 2}}}"#)
                 .unwrap(),
         )
-        .unwrap();
+        .unwrap()
+    }
+
+    fn field(batch: TransitionBatch) -> String {
         let pos = Position {
             step: 0,
             at_step: 0,
             any_transition: false,
             last_tick: 0,
         };
-        match prepare(batch, &config, None, pos) {
+        match prepare(batch, &config(), None, pos) {
             Err(OnlineError::InvalidInput { field, .. }) => field,
             other => panic!("expected a refusal, got {other:?}"),
         }
@@ -507,11 +511,7 @@ mod tests {
 
     #[test]
     fn a_batch_in_range_is_prepared() {
-        let config = SessionConfig::resolve(
-            &serde_json::from_str(r#"{"features": {"tabular": {"n_states": 5, "n_actions": 2}}}"#)
-                .unwrap(),
-        )
-        .unwrap();
+        let config = config();
         let pos = Position {
             step: 7,
             at_step: 1,
