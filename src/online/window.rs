@@ -384,21 +384,17 @@ impl Windows {
     /// An upper bound of [`Self::memory_bytes`] for windows of at most `rows` transitions that
     /// hold at most `keys` keys and (tabular) `pairs` (key, next state) pairs at once: the ring
     /// at `rows` (it never grows past them); a table grown by pushing at the power of two at or
-    /// above its largest count (a `Vec` doubles from 4); a hash map at the capacity of the
-    /// power-of-two bucket count its largest count needs (7/8 of the buckets); the pair table
-    /// at the power of two above twice its pairs (it is at most half full); and for vector
-    /// sessions one cluster a transition. A test holds it against worst-case streams.
+    /// above its largest count (a `Vec` doubles from 4); a hash map at twice the power-of-two
+    /// bucket count its largest count needs, 7/8 of them usable (a map with removals may double
+    /// once more when deleted entries fill it, and from there rehashes in place); the pair
+    /// table at the power of two above twice its pairs (it is at most half full); and for
+    /// vector sessions one cluster a transition. A test holds it against worst-case streams.
     pub fn memory_bound(tabular: bool, width: usize, rows: u64, keys: u64, pairs: u64) -> u64 {
         let width = width as u64;
         let grown = |n: u64, bytes: u64| n.max(4).next_power_of_two() * bytes;
         let map = |n: u64, entry: u64| {
-            let buckets = (n.max(1) * 8).div_ceil(7).next_power_of_two().max(4);
-            let capacity = if buckets < 8 {
-                buckets - 1
-            } else {
-                buckets / 8 * 7
-            };
-            capacity * (entry + 1)
+            let buckets = 2 * (n.max(1) * 8).div_ceil(7).next_power_of_two().max(4);
+            buckets / 8 * 7 * (entry + 1)
         };
         let ring = rows * (8 + 4 + 8) + if tabular { 4 * rows } else { 8 * width * rows };
         // φ sums are extended by 2·width a key: at most twice their largest length.
