@@ -789,21 +789,21 @@ impl Windows {
         let k = self.keys[row];
         if self.tabular {
             let nx = self.nexts[row];
-            let acc = &mut self.next_accs[nx as usize];
-            acc.refs -= 1;
-            if acc.refs == 0 {
-                self.next_index.remove(&acc.packed);
-                self.free_nexts.push(nx);
-                let next = acc.packed & 0xffff_ffff;
-                self.pairs.remove(self.accs[k as usize].key, next);
-            }
+            release_next(
+                &mut self.next_index,
+                &mut self.free_nexts,
+                &mut self.pairs,
+                &self.accs[k as usize],
+                &mut self.next_accs[nx as usize],
+                nx,
+            );
         }
-        let acc = &mut self.accs[k as usize];
-        acc.refs -= 1;
-        if acc.refs == 0 {
-            self.key_index.remove(&acc.key);
-            self.free_keys.push(k);
-        }
+        release_key(
+            &mut self.key_index,
+            &mut self.free_keys,
+            &mut self.accs[k as usize],
+            k,
+        );
         self.head += 1;
         if self.head - self.base >= self.cap {
             self.base += self.cap;
@@ -883,17 +883,8 @@ impl Windows {
             let (acc, nacc) = (&mut accs[k], &mut next_accs[nx]);
             remove_tabular::<OLD>(acc, nacc, r);
             // What `evict_head` does, in its order: the next-state slot, then the key's.
-            nacc.refs -= 1;
-            if nacc.refs == 0 {
-                next_index.remove(&nacc.packed);
-                free_nexts.push(nx as u32);
-                pairs.remove(acc.key, nacc.packed & 0xffff_ffff);
-            }
-            acc.refs -= 1;
-            if acc.refs == 0 {
-                key_index.remove(&acc.key);
-                free_keys.push(k as u32);
-            }
+            release_next(next_index, free_nexts, pairs, acc, nacc, nx as u32);
+            release_key(key_index, free_keys, acc, k as u32);
         });
         // head − base < cap before and at most cap rows left: one wrap, as `evict_head` does it.
         self.head += evicted;
@@ -1203,6 +1194,40 @@ fn visit_rows(
         }
     }
     taken
+}
+
+/// One reference less to next-state slot `nx` of key `acc`; the slot is freed (and its pair
+/// leaves the pair table) when it was the last.
+#[inline(always)]
+fn release_next(
+    next_index: &mut FxHashMap<u64, u32>,
+    free_nexts: &mut Vec<u32>,
+    pairs: &mut PairCache,
+    acc: &KeyAcc,
+    nacc: &mut NextAcc,
+    nx: u32,
+) {
+    nacc.refs -= 1;
+    if nacc.refs == 0 {
+        next_index.remove(&nacc.packed);
+        free_nexts.push(nx);
+        pairs.remove(acc.key, nacc.packed & 0xffff_ffff);
+    }
+}
+
+/// One reference less to key slot `k`; the slot is freed when it was the last.
+#[inline(always)]
+fn release_key(
+    key_index: &mut FxHashMap<u64, u32>,
+    free_keys: &mut Vec<u32>,
+    acc: &mut KeyAcc,
+    k: u32,
+) {
+    acc.refs -= 1;
+    if acc.refs == 0 {
+        key_index.remove(&acc.key);
+        free_keys.push(k);
+    }
 }
 
 /// [`Windows::add`] of a tabular row (reward `r`, its key's and its next state's accumulators)
