@@ -157,7 +157,19 @@ fn packed_varints(mut field: &[u8], out: &mut Vec<u64>) -> Option<()> {
     }
     // Every varint ends with the one byte of it below 0x80.
     out.reserve(field.iter().filter(|&&b| b < 0x80).count());
-    while let Some((&b, rest)) = field.split_first() {
+    loop {
+        // Eight one-byte varints at a time: ids below 128 (states, actions) are the common case,
+        // and one test of the eight high bits replaces eight branches.
+        while let Some((eight, rest)) = field.split_first_chunk::<8>() {
+            if u64::from_le_bytes(*eight) & 0x8080_8080_8080_8080 != 0 {
+                break;
+            }
+            out.extend(eight.iter().map(|&b| u64::from(b)));
+            field = rest;
+        }
+        let Some((&b, rest)) = field.split_first() else {
+            return Some(());
+        };
         if b < 0x80 {
             out.push(u64::from(b));
             field = rest;
@@ -167,7 +179,6 @@ fn packed_varints(mut field: &[u8], out: &mut Vec<u64>) -> Option<()> {
             field = &field[used..];
         }
     }
-    Some(())
 }
 
 /// Append the little-endian doubles of a packed field; `None` unless it is whole doubles.
@@ -384,12 +395,14 @@ mod tests {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for case in 0..200 {
-            let n = rng.random_range(0..50usize);
-            // Values of every varint length, and the extremes.
+            let n = rng.random_range(0..80usize);
+            // Values of every varint length, and the extremes; in every other case mostly
+            // one-byte values, in runs as long as the eight-at-a-time path reads.
+            let small = if case % 2 == 0 { 0 } else { 30 };
             let ids = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<u64> {
                 (0..n)
-                    .map(|_| match rng.random_range(0..4) {
-                        0 => rng.random_range(0..128),
+                    .map(|_| match rng.random_range(0..4 + small) {
+                        0 | 4.. => rng.random_range(0..128),
                         1 => u64::MAX,
                         _ => rng.random::<u64>() >> rng.random_range(0..64),
                     })
