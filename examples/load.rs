@@ -14,7 +14,9 @@
 //!     sessions fed in parallel (one session's batches are serialised by its mutex anyway); with
 //!     `--protobuf` the same batches also as `application/x-protobuf` bodies (answers asked in
 //!     protobuf), in the same run, for every batch size of `--sizes` (default: `--batch`), and
-//!     the ratio protobuf / JSON; `--throughput-only` stops after this phase;
+//!     the ratio protobuf / JSON. The two encodings take turns in blocks of 10 batches, so that
+//!     the machine's changes of speed during the run fall on both alike. `--throughput-only`
+//!     stops after this phase;
 //! (b) `GET /v1/sessions/{id}/schedule` latency, p50/p99, over `--sessions` live sessions while
 //!     a writer keeps ingesting small batches into them round-robin.
 //! (c) tenant isolation (in-process only): a second server with authentication and two tenants;
@@ -34,6 +36,10 @@
 //! out phase (c).
 
 use std::time::{Duration, Instant};
+
+/// The binary's allocator (src/main.rs), so that the in-process server allocates as the binary.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -187,13 +193,13 @@ async fn post_batch(client: &reqwest::Client, url: &str, body: &str) {
 }
 
 async fn post_batch_as(client: &reqwest::Client, url: &str, body: &str, token: Option<&str>) {
-    post_encoded(client, url, Body::Json(body.to_owned()), token).await;
+    post_encoded(client, url, Body::Json(body.to_owned().into()), token).await;
 }
 
 /// A batch body in one of the two encodings.
 #[derive(Clone)]
 enum Body {
-    Json(String),
+    Json(bytes::Bytes),
     Protobuf(bytes::Bytes),
 }
 
@@ -203,9 +209,9 @@ async fn post_encoded(client: &reqwest::Client, url: &str, body: Body, token: Op
         request = request.bearer_auth(token);
     }
     let request = match body {
-        Body::Json(text) => request
+        Body::Json(bytes) => request
             .header("content-type", "application/json")
-            .body(text),
+            .body(bytes),
         Body::Protobuf(bytes) => request
             .header("content-type", "application/x-protobuf")
             .header("accept", "application/x-protobuf")
@@ -244,51 +250,103 @@ fn folder_bytes(dir: &std::path::Path) -> u64 {
     total
 }
 
-/// Phase (a) for one encoding and size: transitions per second over `writers` sessions.
-async fn throughput(
+/// Phase (a)'s sessions `tput-{tag}-{w}`, created and fed one warm-up batch each (connections
+/// opened, windows allocated).
+async fn prepare_writers(
     client: &reqwest::Client,
     base: &str,
     args: &Args,
-    rows: usize,
-    body: Body,
+    body: &Body,
     tag: &str,
-) -> f64 {
-    let deadline = Duration::from_secs(args.max_secs);
+) {
     for w in 0..args.writers {
         create(client, base, &format!("tput-{tag}-{w}")).await;
     }
-    // One warm-up batch per session (connections opened, windows allocated).
     for w in 0..args.writers {
         let url = format!("{base}/v1/sessions/tput-{tag}-{w}/transitions");
         post_encoded(client, &url, body.clone(), None).await;
     }
+}
+
+/// `count` batches spread over the `writers` sessions of `tag`, in parallel: (sent, seconds).
+async fn timed_batches(
+    client: &reqwest::Client,
+    base: &str,
+    args: &Args,
+    body: &Body,
+    tag: &str,
+    count: usize,
+) -> (usize, f64) {
     let started = Instant::now();
     let mut tasks = Vec::new();
     for w in 0..args.writers {
         let (client, body) = (client.clone(), body.clone());
         let url = format!("{base}/v1/sessions/tput-{tag}-{w}/transitions");
-        let share = args.batches / args.writers + usize::from(w < args.batches % args.writers);
+        let share = count / args.writers + usize::from(w < count % args.writers);
         tasks.push(tokio::spawn(async move {
-            let mut sent = 0;
-            while sent < share && started.elapsed() < deadline {
+            for _ in 0..share {
                 post_encoded(&client, &url, body.clone(), None).await;
-                sent += 1;
             }
-            sent
+            share
         }));
     }
     let mut sent = 0;
     for task in tasks {
         sent += task.await.expect("writer");
     }
-    let secs = started.elapsed().as_secs_f64();
-    let transitions = sent * rows;
-    let rate = transitions as f64 / secs;
-    println!(
-        "    {tag}: {transitions} transitions in {secs:.2} s = {rate:.0} transitions/s ({:.3} ms per batch per writer)",
-        secs * 1e3 * args.writers as f64 / sent as f64
-    );
-    rate
+    (sent, started.elapsed().as_secs_f64())
+}
+
+/// Batches per encoding between switches when phase (a) measures both: short enough that a
+/// change of the machine's speed during the run (another process, the host) falls on both
+/// encodings alike, long enough that a switch costs nothing measurable.
+const INTERLEAVE_BLOCK: usize = 10;
+
+/// Phase (a) for one size: transitions per second for each encoding, `--batches` batches each.
+/// With more than one encoding they take turns in blocks of [`INTERLEAVE_BLOCK`] batches, so a
+/// ratio between them is measured over the same stretch of time.
+async fn throughput(
+    client: &reqwest::Client,
+    base: &str,
+    args: &Args,
+    rows: usize,
+    encodings: &[(Body, String)],
+) -> Vec<f64> {
+    for (body, tag) in encodings {
+        prepare_writers(client, base, args, body, tag).await;
+    }
+    let block = if encodings.len() > 1 {
+        INTERLEAVE_BLOCK
+    } else {
+        args.batches
+    };
+    let deadline = args.max_secs as f64;
+    let mut totals = vec![(0usize, 0.0f64); encodings.len()];
+    while totals
+        .iter()
+        .any(|&(sent, secs)| sent < args.batches && secs < deadline)
+    {
+        for ((body, tag), total) in encodings.iter().zip(&mut totals) {
+            let count = block.min(args.batches - total.0);
+            if count == 0 || total.1 >= deadline {
+                continue;
+            }
+            let (sent, secs) = timed_batches(client, base, args, body, tag, count).await;
+            total.0 += sent;
+            total.1 += secs;
+        }
+    }
+    let mut rates = Vec::new();
+    for ((_, tag), &(sent, secs)) in encodings.iter().zip(&totals) {
+        let transitions = sent * rows;
+        let rate = transitions as f64 / secs;
+        println!(
+            "    {tag}: {transitions} transitions in {secs:.2} s = {rate:.0} transitions/s ({:.3} ms per batch per writer)",
+            secs * 1e3 * args.writers as f64 / sent as f64
+        );
+        rates.push(rate);
+    }
+    rates
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -362,25 +420,12 @@ async fn main() {
             encoded.len() / 1024,
             args.writers
         );
-        let json_rate = throughput(
-            &client,
-            &base,
-            &args,
-            rows,
-            Body::Json(body),
-            &format!("json-{rows}"),
-        )
-        .await;
+        let mut encodings = vec![(Body::Json(body.into()), format!("json-{rows}"))];
         if args.protobuf {
-            let pb_rate = throughput(
-                &client,
-                &base,
-                &args,
-                rows,
-                Body::Protobuf(encoded),
-                &format!("protobuf-{rows}"),
-            )
-            .await;
+            encodings.push((Body::Protobuf(encoded), format!("protobuf-{rows}")));
+        }
+        let rates = throughput(&client, &base, &args, rows, &encodings).await;
+        if let [json_rate, pb_rate] = rates[..] {
             println!("    protobuf / JSON = {:.2}", pb_rate / json_rate);
         }
     }
