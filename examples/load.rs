@@ -37,13 +37,13 @@
 
 use std::time::{Duration, Instant};
 
-/// The binary's allocator (src/main.rs), so that the in-process server allocates as the binary.
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Value};
+
+/// The binary's allocator (src/main.rs), so that the in-process server allocates as the binary.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 struct Args {
     addr: Option<String>,
@@ -297,14 +297,15 @@ async fn timed_batches(
     (sent, started.elapsed().as_secs_f64())
 }
 
-/// Batches per encoding between switches when phase (a) measures both: short enough that a
-/// change of the machine's speed during the run (another process, the host) falls on both
+/// Batches per encoding between switches (and between looks at `--max-secs`): short enough that
+/// a change of the machine's speed during the run (another process, the host) falls on both
 /// encodings alike, long enough that a switch costs nothing measurable.
 const INTERLEAVE_BLOCK: usize = 10;
 
-/// Phase (a) for one size: transitions per second for each encoding, `--batches` batches each.
-/// With more than one encoding they take turns in blocks of [`INTERLEAVE_BLOCK`] batches, so a
-/// ratio between them is measured over the same stretch of time.
+/// Phase (a) for one size: transitions per second for each encoding, `--batches` batches each
+/// or as many as `--max-secs` of its own time allow. The encodings take turns in blocks of
+/// [`INTERLEAVE_BLOCK`] batches, so a ratio between them is measured over the same stretch of
+/// time.
 async fn throughput(
     client: &reqwest::Client,
     base: &str,
@@ -315,11 +316,6 @@ async fn throughput(
     for (body, tag) in encodings {
         prepare_writers(client, base, args, body, tag).await;
     }
-    let block = if encodings.len() > 1 {
-        INTERLEAVE_BLOCK
-    } else {
-        args.batches
-    };
     let deadline = args.max_secs as f64;
     let mut totals = vec![(0usize, 0.0f64); encodings.len()];
     while totals
@@ -327,7 +323,7 @@ async fn throughput(
         .any(|&(sent, secs)| sent < args.batches && secs < deadline)
     {
         for ((body, tag), total) in encodings.iter().zip(&mut totals) {
-            let count = block.min(args.batches - total.0);
+            let count = INTERLEAVE_BLOCK.min(args.batches - total.0);
             if count == 0 || total.1 >= deadline {
                 continue;
             }
