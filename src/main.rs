@@ -41,7 +41,8 @@ fn serve(args: ServeArgs) -> htsched::cli::CommandResult {
 
 /// A large batch's columns are megabytes allocated and freed per request: glibc's malloc handed
 /// them back to the kernel and faulted them in again on the next request (about 1,000 page faults
-/// per 65,536-row batch, 12 % of the server's protobuf time); mimalloc keeps them for reuse
+/// per 65,536-row batch, 12 % of the server's protobuf time); mimalloc keeps them for reuse.
+/// Built without transparent huge pages (Cargo.toml), which held a fifth more resident memory
 /// (docs/capacity.md, "The allocator").
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
