@@ -56,7 +56,7 @@ def drift_path(
 
 W0 = np.array([0.8, 1.0, 0.9])
 W1 = np.array([0.9, 1.0, 0.8])
-REGIMES = ("length", "curvature", "kink", "stationary")
+REGIMES = ("length", "curvature", "kink", "transition", "stationary")
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,11 @@ class Ring:
                   `length`, with a large second derivative), w as above, bias 0.15(1 − cos 2πτ)
     * kink:       two fixed bumps compete: r(s,L) = α b(s; 3n/8), r(s,R) = (1 − α) b(s; 5n/8),
                   r(s,N) = their mean, α(τ) = 0.5 − 0.2 cos 2πτ crosses ½ twice per unit τ
+    * transition: the rewards of `length` at τ = 0, fixed; only the dynamics move, with the
+                  bias 0.15(1 − cos 2πτ) of `curvature` (a held-out task: evals/config-heldout.json)
     * stationary: `length` frozen at τ = 0 (the control).
+
+    Rewards are r_scale·r + r_shift (noise scales with r_scale): a task in other reward units.
     """
 
     regime: str = "length"
@@ -81,6 +85,8 @@ class Ring:
     p_move: float = 0.9
     kappa: float = 2.0
     gamma: float = 0.9
+    r_scale: float = 1.0
+    r_shift: float = 0.0
 
     def _bump(self, c: np.ndarray) -> np.ndarray:
         """b(s; c) for centres c of shape (T,) → (T, n)."""
@@ -91,9 +97,12 @@ class Ring:
     def rewards(self, taus) -> np.ndarray:
         """Mean rewards r_τ(s, a) for a vector of τ → (T, n, 3)."""
         taus = np.atleast_1d(np.asarray(taus, float))
+        return self.r_scale * self._unit_rewards(taus) + self.r_shift
+
+    def _unit_rewards(self, taus: np.ndarray) -> np.ndarray:
         n = self.n
         regime = self.regime
-        if regime == "stationary":
+        if regime in ("stationary", "transition"):
             taus = np.zeros_like(taus)
             regime = "length"
         if regime in ("length", "curvature"):
@@ -115,7 +124,7 @@ class Ring:
 
     def bias(self, taus) -> np.ndarray:
         taus = np.atleast_1d(np.asarray(taus, float))
-        if self.regime == "curvature":
+        if self.regime in ("curvature", "transition"):
             return 0.15 * (1.0 - np.cos(2.0 * np.pi * taus))
         return np.zeros_like(taus)
 
@@ -141,7 +150,7 @@ class Ring:
 
     @property
     def reward_scale(self) -> float:
-        return 1.0
+        return self.r_scale
 
 
 # --------------------------------------------------------------------------------------------
@@ -153,15 +162,18 @@ class Ring:
 class Cliff:
     """4×12 cliff walking (Sutton & Barto ex. 6.6): start bottom-left, goal bottom-right, the
     bottom row between them is the cliff (−100 and back to the start), −1 per step otherwise.
-    Actions up, right, down, left. With probability slip(τ) = slip_max·τ the executed action is
-    uniform over the four (the intended one included). The goal is terminal (absorbing, reward 0
-    in the DP). Discount γ for the learner and for the exact DP (episode returns are undiscounted).
+    Actions up, right, down, left. With probability slip(τ) = slip_start + (slip_max −
+    slip_start)·τ the executed action is uniform over the four (the intended one included):
+    `slip_max` is the slip at the end of the drift, and the held-out `cliff_calm` runs it from
+    0.3 down to 0. The goal is terminal (absorbing, reward 0 in the DP). Discount γ for the
+    learner and for the exact DP (episode returns are undiscounted).
     """
 
     rows: int = 4
     cols: int = 12
     slip_max: float = 0.3
     gamma: float = 0.95
+    slip_start: float = 0.0
 
     @property
     def n_states(self) -> int:
@@ -201,7 +213,24 @@ class Cliff:
         return nxt, rew
 
     def slip(self, tau) -> np.ndarray:
-        return self.slip_max * np.clip(np.atleast_1d(np.asarray(tau, float)), 0.0, 1.0)
+        x = np.clip(np.atleast_1d(np.asarray(tau, float)), 0.0, 1.0)
+        return self.slip_start + (self.slip_max - self.slip_start) * x
+
+    def mover(self, env_rng: np.random.Generator, tau: np.ndarray):
+        """move(j, s, a) -> (s', r) for step j + 1 of a run on the drift path τ, from the
+        environment's own streams (drawn here, once per run, in a fixed order)."""
+        T = len(tau) - 1
+        slip = self.slip(tau).tolist()
+        uslip = env_rng.random(T).tolist()
+        slipa = env_rng.integers(0, 4, T).tolist()
+        nxt_a, rew_a = self.deterministic()
+        nxt, rew = nxt_a.tolist(), rew_a.tolist()
+
+        def move(j, s, a):
+            ae = slipa[j] if uslip[j] < slip[j + 1] else a
+            return nxt[s][ae], rew[s][ae]
+
+        return move
 
     def mdp(self, tau: float):
         nxt, rew = self.deterministic()
@@ -212,3 +241,87 @@ class Cliff:
         P = (1.0 - p) * onehot + p * onehot.mean(axis=1, keepdims=True)
         r = (1.0 - p) * rew + p * rew.mean(axis=1, keepdims=True)
         return P, r
+
+
+# --------------------------------------------------------------------------------------------
+# Windy gridworld with a drifting wind (a held-out task: evals/config-heldout.json)
+# --------------------------------------------------------------------------------------------
+
+WIND = (0, 0, 0, 1, 1, 1, 2, 2, 1, 0)
+
+
+@dataclass(frozen=True)
+class Windy:
+    """7×10 windy gridworld (Sutton & Barto ex. 6.5): start (3, 0), goal (3, 7), −1 per step,
+    actions up, right, down, left; the wind of the current column pushes the agent up by its
+    strength. The wind pattern drifts sideways: at shift x(τ) = shift_max·τ the column c has the
+    wind of column c − k (cyclically) with probability 1 − f and of c − k − 1 with probability f,
+    where k = ⌊x⌋ and f = x − k, so the kernel moves continuously with τ. The goal is terminal."""
+
+    rows: int = 7
+    cols: int = 10
+    shift_max: float = 3.0
+    gamma: float = 0.95
+
+    @property
+    def n_states(self) -> int:
+        return self.rows * self.cols
+
+    @property
+    def start(self) -> int:
+        return 3 * self.cols
+
+    @property
+    def goal(self) -> int:
+        return 3 * self.cols + 7
+
+    @property
+    def reward_scale(self) -> float:
+        return 1.0
+
+    def table(self, k: int) -> np.ndarray:
+        """Next states (S, 4) with the wind pattern shifted k columns."""
+        S = self.n_states
+        nxt = np.zeros((S, 4), dtype=np.int64)
+        moves = [(-1, 0), (0, 1), (1, 0), (0, -1)]
+        for s in range(S):
+            r0, c0 = divmod(s, self.cols)
+            wind = WIND[(c0 - k) % self.cols]
+            for a, (dr, dc) in enumerate(moves):
+                r1 = min(max(r0 + dr - wind, 0), self.rows - 1)
+                c1 = min(max(c0 + dc, 0), self.cols - 1)
+                nxt[s, a] = r1 * self.cols + c1
+        nxt[self.goal, :] = self.goal
+        return nxt
+
+    def shift(self, tau) -> np.ndarray:
+        return self.shift_max * np.clip(np.atleast_1d(np.asarray(tau, float)), 0.0, 1.0)
+
+    def mdp(self, tau: float):
+        x = float(self.shift(tau)[0])
+        k = int(math.floor(x))
+        f = x - k
+        S = self.n_states
+        P = np.zeros((S, 4, S))
+        rows, acts = np.arange(S)[:, None], np.arange(4)[None, :]
+        P[rows, acts, self.table(k)] += 1.0 - f
+        P[rows, acts, self.table(k + 1)] += f
+        r = np.full((S, 4), -1.0)
+        r[self.goal, :] = 0.0
+        return P, r
+
+    def mover(self, env_rng: np.random.Generator, tau: np.ndarray):
+        """move(j, s, a) -> (s', r) for step j + 1 (see `Cliff.mover`)."""
+        T = len(tau) - 1
+        x = self.shift(tau)
+        k = np.floor(x).astype(np.int64)
+        frac = (x - k).tolist()
+        k = k.tolist()
+        uwind = env_rng.random(T).tolist()
+        tables = [self.table(i).tolist() for i in range(int(math.ceil(self.shift_max)) + 2)]
+
+        def move(j, s, a):
+            nxt = tables[k[j + 1] + (uwind[j] < frac[j + 1])]
+            return nxt[s][a], -1.0
+
+        return move

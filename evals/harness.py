@@ -134,7 +134,8 @@ def _spec_get(spec, key, default=None):
 
 
 def deep_tasks(cfg: dict, quick: bool) -> tuple[dict[str, Task], str | None]:
-    """The deep tasks (config `deep.tasks` may name a subset), or ({}, why not)."""
+    """The deep tasks (config `deep.tasks` names them; by default every task that is not held
+    out, with its control), or ({}, why not)."""
     try:
         import evals.deep as deep  # noqa: F401 - lazy: may need torch
     except Exception as e:  # noqa: BLE001 - any import failure means "skip with a note"
@@ -148,6 +149,8 @@ def deep_tasks(cfg: dict, quick: bool) -> tuple[dict[str, Task], str | None]:
             if unknown:
                 return {}, f"config deep.tasks names unknown deep tasks {unknown}; known: {sorted(specs)}"
             specs = {n: s for n, s in specs.items() if n in only}
+        else:
+            specs = {n: s for n, s in specs.items() if not _spec_get(s, "held_out", False)}
         return {n: DeepTask(n, spec, quick, cfg) for n, spec in specs.items()}, None
     except Exception as e:  # noqa: BLE001
         return {}, f"evals.deep failed to describe its tasks ({type(e).__name__}: {e})"

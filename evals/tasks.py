@@ -16,7 +16,7 @@ from collections import OrderedDict
 import numpy as np
 
 from . import dp, service
-from .envs import Cliff, Ring, drift_path, rngs
+from .envs import Cliff, Ring, Windy, drift_path, rngs
 
 
 class Task:
@@ -115,7 +115,8 @@ class RingTask(Task):
     def __init__(self, name, tcfg):
         super().__init__(name, tcfg)
         self.env = Ring(regime=tcfg["regime"], n=tcfg["n"], eps=tcfg["eps_mix"],
-                        p_move=tcfg["p_move"], kappa=tcfg["kappa"], gamma=tcfg["gamma"])
+                        p_move=tcfg["p_move"], kappa=tcfg["kappa"], gamma=tcfg["gamma"],
+                        r_scale=tcfg.get("r_scale", 1.0), r_shift=tcfg.get("r_shift", 0.0))
         if self.env.regime == "stationary":
             self.control = True
 
@@ -246,17 +247,21 @@ class RingTask(Task):
 
 
 # --------------------------------------------------------------------------------------------
-# Cliff walking with drifting slip + Q-learning
+# Cliff walking with drifting slip + Q-learning (and the windy gridworld, the same episodic loop)
 # --------------------------------------------------------------------------------------------
 
 
 class CliffTask(Task):
+    """Episodic Q-learning on a grid whose kernel drifts: the environment gives `mover`, `mdp`,
+    `start`, `goal`, `n_states`, `gamma` and `reward_scale`."""
+
     metric = "area"
     higher_is_better = True
 
     def __init__(self, name, tcfg):
         super().__init__(name, tcfg)
-        self.env = Cliff(slip_max=tcfg["slip_max"], gamma=tcfg["gamma"])
+        self.env = Cliff(slip_max=tcfg["slip_max"], gamma=tcfg["gamma"],
+                         slip_start=tcfg.get("slip_start", 0.0))
 
     def tau(self, seed, drifting):
         c = self.cfg
@@ -291,14 +296,10 @@ class CliffTask(Task):
         S, T, h, gamma = env.n_states, c["steps"], c["h"], env.gamma
         start, goal, tmax = env.start, env.goal, c["max_episode_steps"]
         tr = self.truth(seed, drifting)
-        slip = env.slip(tr["tau"]).tolist()
         env_rng, _, lrn_rng = rngs(seed)
-        uslip = env_rng.random(T).tolist()
-        slipa = env_rng.integers(0, 4, T).tolist()
+        move = env.mover(env_rng, tr["tau"])
         uexp = lrn_rng.random(T).tolist()
         uact = lrn_rng.integers(0, 4, T).tolist()
-        nxt_a, rew_a = env.deterministic()
-        nxt, rew = nxt_a.tolist(), rew_a.tolist()
         eps_g = c["eps_greedy"]
 
         eta = float(base["eta"])
@@ -321,8 +322,7 @@ class CliffTask(Task):
                     for b in (1, 2, 3):
                         if q[b] > best:
                             a, best = b, q[b]
-                ae = slipa[j] if uslip[j] < slip[j + 1] else a
-                s2, r = nxt[s][ae], rew[s][ae]
+                s2, r = move(j, s, a)
                 if s2 == goal:
                     target = r
                 else:
@@ -374,6 +374,12 @@ class CliffTask(Task):
             "true_drift": {"tick": tr["checks"].tolist(), "q": tr["drift_q"].tolist(),
                            "tau": tr["drift_tau"].tolist()},
         }
+
+
+class WindyTask(CliffTask):
+    def __init__(self, name, tcfg):
+        Task.__init__(self, name, tcfg)
+        self.env = Windy(shift_max=tcfg["shift_max"], gamma=tcfg["gamma"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -535,4 +541,4 @@ class PlanningTask(RingTask):
         }
 
 
-KINDS = {"ring": RingTask, "cliff": CliffTask, "planning": PlanningTask}
+KINDS = {"ring": RingTask, "cliff": CliffTask, "windy": WindyTask, "planning": PlanningTask}

@@ -50,6 +50,25 @@ TASKS: dict[str, dict] = {
         "dqn": dict(_COMMON_DQN),
         "group": "deep",
     },
+    "cartpole_push": {
+        "env": "CartPole-v1",
+        "obs_dim": 4,
+        "n_actions": 2,
+        "drift": ("push force 10·3^z N (3.3 … 30; a policy trained at 10 N and frozen keeps "
+                  "≈ 500 under ×0.3 … ×3): held out, evals/config-heldout.json; z ∈ [-1, 1]"),
+        "drift_parameter": "z",
+        "steps": 40_000,
+        "quick_steps": 5_000,
+        "stationary_frac": STATIONARY_FRAC,
+        "drift_path_length": PATH_LENGTH["cartpole_push"],
+        "max_episode_steps": 500,
+        "keying": {"simhash": 8},
+        "obs_scale": [2.4, 3.0, 0.21, 3.0],
+        "default_base": {"lr": 1e-3, "nu": 5e-3},
+        "dqn": dict(_COMMON_DQN),
+        "group": "deep",
+        "held_out": True,
+    },
     "acrobot": {
         "env": "Acrobot-v1",
         "obs_dim": 6,
@@ -75,7 +94,7 @@ TASKS: dict[str, dict] = {
 CONTROLS: dict[str, dict] = {
     f"{name}_stationary": dict(spec, control=True, env_task=name,
                                drift=f"none: the initial physics of {name} throughout")
-    for name, spec in TASKS.items()
+    for name, spec in TASKS.items() if not spec.get("held_out")
 }
 
 

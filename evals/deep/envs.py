@@ -94,6 +94,20 @@ def apply_cartpole(env, z: float, action=None) -> None:
     env.polemass_length = env.masspole * env.length
 
 
+CARTPOLE_FORCE_RATIO = 3.0    # push force 10·3^z: 3.3 … 30 N (held-out task)
+
+
+def cartpole_push_physics(z: float) -> dict:
+    """The push force 10·3^z N (gymnasium's 10 at z = 0). A held-out task
+    (evals/config-heldout.json): a frozen policy keeps ≈ 500 under ×0.3 … ×3 (above), so the
+    drift is real in the next states but does not force relearning."""
+    return {"force_mag": 10.0 * CARTPOLE_FORCE_RATIO ** z}
+
+
+def apply_cartpole_push(env, z: float, action=None) -> None:
+    env.force_mag = cartpole_push_physics(z)["force_mag"]
+
+
 def acrobot_physics(z: float) -> dict:
     """Motor torque 2^(-0.75z) N·m (weaker for z > 0) and outer-link mass 2^(0.5z) kg."""
     return {"torque": 2.0 ** (ACROBOT_TORQUE_EXP * z), "LINK_MASS_2": 2.0 ** (ACROBOT_MASS_EXP * z)}
@@ -128,14 +142,16 @@ class DriftWrapper(gym.Wrapper):
 # by these constants (a fixed map of the raw observation, never a learned representation).
 OBS_SCALE = {
     "cartpole": np.array([2.4, 3.0, 0.21, 3.0]),
+    "cartpole_push": np.array([2.4, 3.0, 0.21, 3.0]),
     "acrobot": np.array([1.0, 1.0, 1.0, 1.0, 4 * math.pi, 9 * math.pi]),
 }
-GYM_ID = {"cartpole": "CartPole-v1", "acrobot": "Acrobot-v1"}
+GYM_ID = {"cartpole": "CartPole-v1", "cartpole_push": "CartPole-v1", "acrobot": "Acrobot-v1"}
 # CartPole's learner re-adapts fast: at path 6 a static learner at its best lr lost only ≈ 3 % of
 # its area to the drift (6 seeds); at 12 it lost 9–13 % (README).
-PATH_LENGTH = {"cartpole": 12.0, "acrobot": BASE_SPEED_PATH}
-APPLY = {"cartpole": apply_cartpole, "acrobot": apply_acrobot}
-PHYSICS = {"cartpole": cartpole_physics, "acrobot": acrobot_physics}
+PATH_LENGTH = {"cartpole": 12.0, "cartpole_push": 12.0, "acrobot": BASE_SPEED_PATH}
+APPLY = {"cartpole": apply_cartpole, "cartpole_push": apply_cartpole_push, "acrobot": apply_acrobot}
+PHYSICS = {"cartpole": cartpole_physics, "cartpole_push": cartpole_push_physics,
+           "acrobot": acrobot_physics}
 
 
 def make_env(task: str, seed: int, n_steps: int, drifting: bool = True,

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from evals import dp
-from evals.envs import Cliff, Ring, drift_path, rngs
+from evals.envs import Cliff, Ring, Windy, drift_path, rngs
 from evals.harness import pearson
 
 
-@pytest.mark.parametrize("regime", ["length", "curvature", "kink", "stationary"])
+@pytest.mark.parametrize("regime", ["length", "curvature", "kink", "transition", "stationary"])
 @pytest.mark.parametrize("tau", [0.0, 0.137, 0.5, 1.73])
 def test_q_star_satisfies_the_bellman_optimality_equation(regime, tau):
     ring = Ring(regime=regime)
@@ -33,6 +33,43 @@ def test_cliff_q_star_satisfies_bellman_and_slip_rows_are_stochastic():
     Q, V, _ = dp.q_star(*cliff.mdp(0.0), cliff.gamma)
     want = -sum(cliff.gamma**k for k in range(13))
     assert abs(V[cliff.start] - want) < 1e-10
+
+
+def test_transition_regime_moves_only_the_kernel_and_scaled_rewards_are_affine():
+    moving, frozen = Ring(regime="transition"), Ring(regime="stationary")
+    for tau in (0.0, 0.3, 0.77):
+        np.testing.assert_array_equal(moving.rewards(tau), frozen.rewards(tau))
+    assert np.abs(moving.mdp(0.5)[0] - frozen.mdp(0.5)[0]).max() > 0.1
+    scaled = Ring(regime="length", r_scale=100.0, r_shift=20.0)
+    np.testing.assert_allclose(scaled.rewards(0.4), 100.0 * Ring().rewards(0.4) + 20.0, rtol=1e-15)
+    assert scaled.reward_scale == 100.0
+
+
+def test_cliff_slip_runs_from_its_start_to_its_end():
+    calm = Cliff(slip_start=0.3, slip_max=0.0)
+    np.testing.assert_allclose(calm.slip([0.0, 0.5, 1.0, 2.0]), [0.3, 0.15, 0.0, 0.0], atol=1e-15)
+    np.testing.assert_array_equal(Cliff().slip([0.0, 0.5, 1.0]), 0.3 * np.array([0.0, 0.5, 1.0]))
+
+
+def test_windy_kernel_is_stochastic_its_optimum_is_fifteen_steps_and_the_sampler_follows_it():
+    windy = Windy()
+    for tau in (0.0, 0.25, 0.5, 1.0):
+        P, r = windy.mdp(tau)
+        np.testing.assert_allclose(P.sum(axis=2), 1.0, atol=1e-14)
+        Q, V, _ = dp.q_star(P, r, windy.gamma)
+        assert dp.bellman_residual(P, r, windy.gamma, Q) < 1e-10
+        assert abs(V[windy.goal]) < 1e-12
+    # Sutton & Barto's windy gridworld: 15 moves from start to goal with four actions
+    _, V, _ = dp.q_star(*windy.mdp(0.0), windy.gamma)
+    assert abs(V[windy.start] + sum(windy.gamma**k for k in range(15))) < 1e-10
+    # the sampled next states follow the kernel where the wind is mixed (shift 1.5, column 7)
+    tau = np.full(40_001, 0.5)
+    move = windy.mover(np.random.default_rng(7), tau)
+    P, _ = windy.mdp(0.5)
+    s, a = 47, 0  # row 4, column 7, up: pushed one row or two
+    seen = np.bincount([move(j, s, a)[0] for j in range(40_000)], minlength=windy.n_states) / 40_000
+    assert set(np.nonzero(seen)[0]) == set(np.nonzero(P[s, a])[0]) and len(np.nonzero(seen)[0]) == 2
+    np.testing.assert_allclose(seen, P[s, a], atol=0.01)
 
 
 @pytest.mark.parametrize("regime", ["length", "curvature", "kink"])

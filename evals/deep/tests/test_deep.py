@@ -42,6 +42,9 @@ def test_the_physics_follow_z(task):
                 assert u.length == pytest.approx(p["length"])
                 assert u.polemass_length == pytest.approx(u.masspole * u.length)
                 assert u.force_mag == 10.0
+            elif task == "cartpole_push":
+                assert u.force_mag == pytest.approx(p["force_mag"])
+                assert u.length == 0.5
             else:
                 k = p["torque"]
                 assert u.AVAIL_TORQUE == pytest.approx([-k, 0.0, k])
@@ -114,7 +117,9 @@ def test_a_quick_static_run(drifting):
 
 def test_a_stationary_control_keeps_the_initial_physics_even_when_asked_to_drift():
     pytest.importorskip("torch")
-    assert sorted(CONTROLS) == sorted(f"{t}_stationary" for t in TASKS)
+    # a held-out task has no control of its own: it would repeat its environment's at z = 0
+    assert sorted(CONTROLS) == sorted(f"{t}_stationary" for t, s in TASKS.items()
+                                      if not s.get("held_out"))
     assert spec_of("acrobot_stationary")["control"] and not spec_of("acrobot").get("control")
     r = run_episode_task("cartpole_stationary", None, {"lr": 1e-3, "nu": 5e-3}, 1, None, True,
                          drifting=True)
@@ -145,6 +150,10 @@ def test_config_deep_tasks_restricts_the_suite_and_names_unknown_tasks():
     tasks, note = deep_tasks({"deep": {"tasks": ["acrobot", "acrobot_stationary"]}}, quick=True)
     assert note is None and sorted(tasks) == ["acrobot", "acrobot_stationary"]
     tasks, note = deep_tasks({}, quick=True)
-    assert note is None and set(tasks) == set(TASKS) | set(CONTROLS)
+    held_out = {t for t, s in TASKS.items() if s.get("held_out")}
+    assert held_out == {"cartpole_push"}
+    assert note is None and set(tasks) == (set(TASKS) - held_out) | set(CONTROLS)
+    tasks, note = deep_tasks({"deep": {"tasks": ["cartpole_push"]}}, quick=True)
+    assert note is None and list(tasks) == ["cartpole_push"]
     tasks, note = deep_tasks({"deep": {"tasks": ["acrobat"]}}, quick=True)
     assert tasks == {} and "acrobat" in note
