@@ -1,4 +1,5 @@
-"""The evaluation suite end to end: `python -m evals.run --quick` through the real server.
+"""The evaluation suite end to end: `python -m evals.run --quick` through the real server, and
+the held-out tabular tasks (`--config evals/config-heldout.json`) the same way.
 
 About a minute and a quarter here with the debug server (scripts/test.sh sets HTSCHED_BIN to
 it). The targets are measurements and are not asserted, except what the policy guarantees by
@@ -53,3 +54,31 @@ def test_the_quick_suite_runs_every_task_and_method_through_the_server(tmp_path)
     assert "## Targets" in report
     for name in tasks:
         assert (out / f"{name}.png").stat().st_size > 10_000, name
+
+
+def test_the_held_out_tabular_tasks_run_through_the_server(tmp_path):
+    """evals/config-heldout.json in quick mode: every held-out tabular task and method gives a
+    result through the server, and none diverges (their figures are measurements, README)."""
+    out = tmp_path / "heldout"
+    done = subprocess.run(
+        [sys.executable, "-m", "evals.run", "--quick", "--config", "evals/config-heldout.json",
+         "--only", "ring,cliff", "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=900,
+    )
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["server"] and doc["server"]["healthz"]["status"] == "ok", "no server answered"
+    assert not set(doc["seeds"]["tuning"]) & set(doc["seeds"]["test"])
+    main_test_seeds = json.loads((ROOT / "evals" / "config.json").read_text())["seeds"]["test"]
+    assert not set(doc["seeds"]["test"]) & set(main_test_seeds)
+    tasks = doc["tables"]
+    assert set(tasks) == {"ring_transition", "ring_scaled", "ring_scaled_stationary", "ring_big",
+                          "windy", "windy_stationary", "cliff_calm", "cliff_slippery_stationary"}
+    methods = ["static_hindsight", "static_stationary"] + [
+        f"{m}@{b}" for m in doc["config"]["schedule_methods"] for b in doc["config"]["bases"]
+    ]
+    for name, table in tasks.items():
+        for method in methods:
+            row = table[method]
+            assert "na" not in row, (name, method, row.get("na"))
+            assert row["n"] >= 1 and row["errors"] == 0 and row["diverged"] == 0, (name, method, row)
