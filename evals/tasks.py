@@ -1,5 +1,6 @@
-"""The tabular tasks: drifting ring (Q-learning), cliff walking with drifting slip (Q-learning),
-and planning on the drifting ring (online model + sampled depth-limited lookahead).
+"""The tabular tasks: drifting ring (Q-learning), cliff walking with drifting slip and the windy
+gridworld with a drifting wind (Q-learning), and planning on the drifting ring (online model +
+sampled depth-limited lookahead).
 
 Every task follows the same protocol (`Task`): `grid` (base configs to tune over),
 `run(method_cfg, base, seed, drifting, server_url) -> dict`, `metric`, `higher_is_better`.
