@@ -50,25 +50,6 @@ TASKS: dict[str, dict] = {
         "dqn": dict(_COMMON_DQN),
         "group": "deep",
     },
-    "cartpole_push": {
-        "env": "CartPole-v1",
-        "obs_dim": 4,
-        "n_actions": 2,
-        "drift": ("push force 10·3^z N (3.3 … 30; a policy trained at 10 N and frozen keeps "
-                  "≈ 500 under ×0.3 … ×3): held out, evals/config-heldout.json; z ∈ [-1, 1]"),
-        "drift_parameter": "z",
-        "steps": 40_000,
-        "quick_steps": 5_000,
-        "stationary_frac": STATIONARY_FRAC,
-        "drift_path_length": PATH_LENGTH["cartpole_push"],
-        "max_episode_steps": 500,
-        "keying": {"simhash": 8},
-        "obs_scale": [2.4, 3.0, 0.21, 3.0],
-        "default_base": {"lr": 1e-3, "nu": 5e-3},
-        "dqn": dict(_COMMON_DQN),
-        "group": "deep",
-        "held_out": True,
-    },
     "acrobot": {
         "env": "Acrobot-v1",
         "obs_dim": 6,
@@ -88,6 +69,16 @@ TASKS: dict[str, dict] = {
         "group": "deep",
     },
 }
+
+# A held-out task (evals/config-heldout.json): CartPole's learner and features, another drift.
+TASKS["cartpole_push"] = dict(
+    TASKS["cartpole"],
+    drift=("push force 10·3^z N (3.3 … 30; a policy trained at 10 N and frozen keeps ≈ 500 "
+           "under ×0.3 … ×3); z ∈ [-1, 1]"),
+    drift_path_length=PATH_LENGTH["cartpole_push"],
+    dqn=dict(_COMMON_DQN),
+    held_out=True,
+)
 
 # The stationary controls: the same environment and learner with the initial physics throughout,
 # so a schedule's false alarms (the learner's own policy change read as drift) are measured.
