@@ -1170,7 +1170,9 @@ impl Windows {
 
 /// Call `f(key slot, reward, next slot)` for the ring rows of `ranges` in order while their step
 /// is at most `limit`; returns how many rows it took. The columns are (steps, keys, rewards,
-/// next states), zipped as slices, so the loop has no bounds checks on them.
+/// next states). Steps never decrease along the ring (validation keeps a stream's steps in
+/// order), so those rows are a prefix of the ranges, found by binary search: the loop then
+/// reads no step, and zips the other columns as slices, without bounds checks on them.
 #[inline(always)]
 fn visit_rows(
     (steps, keys, rewards, nexts): (&[u64], &[u32], &[f64], &[u32]),
@@ -1180,17 +1182,18 @@ fn visit_rows(
 ) -> u64 {
     let mut taken = 0;
     for range in ranges {
-        let rows = steps[range.clone()]
+        let due = steps[range.clone()].partition_point(|&step| step <= limit);
+        let rows = range.start..range.start + due;
+        let cols = keys[rows.clone()]
             .iter()
-            .zip(&keys[range.clone()])
-            .zip(&rewards[range.clone()])
-            .zip(&nexts[range]);
-        for (((&step, &k), &r), &nx) in rows {
-            if step > limit {
-                return taken;
-            }
+            .zip(&rewards[rows.clone()])
+            .zip(&nexts[rows]);
+        for ((&k, &r), &nx) in cols {
             f(k as usize, r, nx as usize);
-            taken += 1;
+        }
+        taken += due as u64;
+        if due < range.len() {
+            break;
         }
     }
     taken
