@@ -129,9 +129,27 @@ struct Change {
     scale2: f64,
 }
 
+/// The mean and variance of q under the null, F(1, ν) with ν = `dof` > 4: ν/(ν−2) and
+/// 2ν²(ν−1)/((ν−2)²(ν−4)). Both parts of a key share them, so they are computed once a key.
+#[derive(Clone, Copy)]
+struct NullMoments {
+    mean: f64,
+    var: f64,
+}
+
+impl NullMoments {
+    fn of(dof: f64) -> NullMoments {
+        NullMoments {
+            mean: dof / (dof - 2.0),
+            var: 2.0 * dof * dof * (dof - 1.0) / ((dof - 2.0) * (dof - 2.0) * (dof - 4.0)),
+        }
+    }
+}
+
 impl Part {
-    /// Add a key with `dof` degrees of freedom, `nbar` visits per window and weight `w`.
-    fn add(&mut self, change: Change, dof: f64, nbar: f64, w: f64) {
+    /// Add a key with the null moments of its degrees of freedom, `nbar` visits per window and
+    /// weight `w`.
+    fn add(&mut self, change: Change, null: NullMoments, nbar: f64, w: f64) {
         let Change {
             d2,
             s2,
@@ -147,11 +165,8 @@ impl Part {
             // Deterministic and unchanged: no information either way.
             return;
         };
-        // F(1, ν): mean ν/(ν−2), variance 2ν²(ν−1)/((ν−2)²(ν−4)).
-        let mean = dof / (dof - 2.0);
-        let var = 2.0 * dof * dof * (dof - 1.0) / ((dof - 2.0) * (dof - 2.0) * (dof - 4.0));
-        self.excess += q - mean;
-        self.null_var += var;
+        self.excess += q - null.mean;
+        self.null_var += null.var;
         self.keys += 1;
         self.drift2 += w * (d2 - s2).max(0.0) / (nbar * nbar);
         self.noise += w * sigma2;
@@ -205,7 +220,8 @@ pub fn measure(keys: impl IntoIterator<Item = KeyStats>) -> Reading {
             sigma2: pooled,
             scale2: level * level,
         };
-        reward.add(reward_change, dof, nbar, w);
+        let null = NullMoments::of(dof);
+        reward.add(reward_change, null, nbar, w);
         // φ rows are one-hot or sent features; 1 is their scale for the deterministic test.
         let transition_change = Change {
             d2: st.dp2,
@@ -213,7 +229,7 @@ pub fn measure(keys: impl IntoIterator<Item = KeyStats>) -> Reading {
             sigma2: ((st.n_r - 1.0) * st.tr_r + (st.n_o - 1.0) * st.tr_o) / samples,
             scale2: 1.0,
         };
-        transition.add(transition_change, dof, nbar, w);
+        transition.add(transition_change, null, nbar, w);
     }
     Reading {
         z_reward: reward.z(),
