@@ -149,30 +149,28 @@ struct PairEntry {
     slots: (u32, u32),
 }
 
-impl PartialEq for PairCache {
-    fn eq(&self, _: &PairCache) -> bool {
-        true
-    }
+/// The home entry of (key, next) in a table of 2^(64 − `shift`) entries: the key multiplied
+/// through, the next state mixed in, and Fibonacci hashing of that, so every input bit reaches
+/// the high bits that pick the entry.
+#[inline(always)]
+fn home(key: u64, next: u64, shift: u32) -> usize {
+    let h = key.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ next;
+    (h.wrapping_mul(0xbf58_476d_1ce4_e5b9) >> shift) as usize
 }
 
-impl PairCache {
-    /// The home entry of (key, next) (entries must not be empty): the key multiplied through,
-    /// the next state mixed in, and Fibonacci hashing of that, so every input bit reaches the
-    /// high bits that pick the entry.
-    #[inline(always)]
-    fn home(&self, key: u64, next: u64) -> usize {
-        let h = key.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ next;
-        (h.wrapping_mul(0xbf58_476d_1ce4_e5b9) >> self.shift) as usize
-    }
+/// A [`PairCache`] with entries, read-only.
+#[derive(Clone, Copy)]
+struct PairLookup<'a> {
+    entries: &'a [PairEntry],
+    shift: u32,
+}
 
+impl PairLookup<'_> {
     #[inline(always)]
-    fn get(&self, key: u64, next: u64) -> Option<(u32, u32)> {
-        if self.entries.is_empty() {
-            return None;
-        }
+    fn get(self, key: u64, next: u64) -> Option<(u32, u32)> {
         let mask = self.entries.len() - 1;
         let tag = next + 1;
-        let mut i = self.home(key, next);
+        let mut i = home(key, next, self.shift);
         loop {
             let e = &self.entries[i];
             if e.tag == tag && e.key == key {
@@ -183,6 +181,36 @@ impl PairCache {
             }
             i = (i + 1) & mask;
         }
+    }
+}
+
+impl PartialEq for PairCache {
+    fn eq(&self, _: &PairCache) -> bool {
+        true
+    }
+}
+
+impl PairCache {
+    /// The home entry of (key, next) (entries must not be empty).
+    #[inline(always)]
+    fn home(&self, key: u64, next: u64) -> usize {
+        home(key, next, self.shift)
+    }
+
+    #[inline(always)]
+    fn get(&self, key: u64, next: u64) -> Option<(u32, u32)> {
+        self.lookup()?.get(key, next)
+    }
+
+    /// The entries and shift as plain values (none before the first pair), for a loop of
+    /// look-ups that also writes through other fields of the windows: read through `self`,
+    /// they were loaded again on every row.
+    #[inline(always)]
+    fn lookup(&self) -> Option<PairLookup<'_>> {
+        (!self.entries.is_empty()).then_some(PairLookup {
+            entries: &self.entries,
+            shift: self.shift,
+        })
     }
 
     /// Add a pair that is not in the table.
@@ -550,23 +578,29 @@ impl Windows {
 
     /// The slots of the leading rows of `keys`/`nexts` whose pairs are in the cache (each with
     /// one more reference), written to the ring's key and next-state columns from row `row` on;
-    /// returns how many rows it took. The columns and accumulators are slices here, so the loop
-    /// keeps their pointers in registers and checks no column bounds.
+    /// returns how many rows it took. The columns and accumulators are slices here, so the loops
+    /// check no column bounds. The slots are found first and referenced in a second loop: one
+    /// loop for both had more live pointers than registers and spilled them on every row.
     #[inline(always)]
     fn push_cached_pairs(&mut self, row: usize, keys: &[u64], nexts: &[u64]) -> usize {
-        let pairs = &self.pairs;
-        let (accs, next_accs) = (&mut self.accs[..], &mut self.next_accs[..]);
+        let Some(pairs) = self.pairs.lookup() else {
+            return 0;
+        };
         let slots = self.keys[row..].iter_mut().zip(&mut self.nexts[row..]);
         let mut taken = 0;
         for ((key_slot, next_slot), (&key, &next)) in slots.zip(keys.iter().zip(nexts)) {
             let Some((k, nx)) = pairs.get(key, next) else {
                 break;
             };
-            accs[k as usize].refs += 1;
-            next_accs[nx as usize].refs += 1;
             *key_slot = k;
             *next_slot = nx;
             taken += 1;
+        }
+        let (accs, next_accs) = (&mut self.accs[..], &mut self.next_accs[..]);
+        let rows = row..row + taken;
+        for (&k, &nx) in self.keys[rows.clone()].iter().zip(&self.nexts[rows]) {
+            accs[k as usize].refs += 1;
+            next_accs[nx as usize].refs += 1;
         }
         taken
     }
