@@ -403,7 +403,7 @@ config_fields! {
     #[schema(minimum = 0.0, exclusive_maximum = 1.0)]
     drift_beta: f64 = 0.7,
     /// `tracking`: η = κ·(4ρ̃)^{1/3} inside [eta_min, eta_max].
-    kappa: f64 = 3.0,
+    kappa: f64 = 2.0,
     /// `tracking`: the default eta_max is `eta_range`·eta0 (the largest multiplier of η and B).
     #[schema(minimum = 1.0, maximum = 1000.0)]
     eta_range: f64 = 4.0,
@@ -548,7 +548,16 @@ impl SessionConfig {
     fn bound_rules(&self) -> [(&'static str, (f64, &'static str)); 5] {
         let tracking = self.policy == Policy::Tracking;
         let up = self.eta_direction == EtaDirection::Up;
-        let (eta_min, eta_max) = if tracking {
+        let tabular = matches!(self.features, Features::Tabular(_));
+        let (eta_min, eta_max) = if tracking && tabular {
+            // The Bellman law moves η both ways within [η0/eta_range, eta_range·η0]; the noise
+            // response keeps its own floor η0/eta_range_down.
+            let down = self.eta_range.max(self.eta_range_down);
+            (
+                (self.eta0 / down, "eta0/max(eta_range, eta_range_down)"),
+                (self.eta_range * self.eta0, "eta_range·eta0"),
+            )
+        } else if tracking {
             (
                 (self.eta0 / self.eta_range_down, "eta0/eta_range_down"),
                 (self.eta_range * self.eta0, "eta_range·eta0"),
@@ -1023,7 +1032,13 @@ mod tests {
         assert_eq!(fields, ["eta_min", "eta_max", "lambda_max"]);
         let tracking =
             SessionConfig::resolve(&input(r#"{"preset":"tracking","eta0":0.1}"#)).unwrap();
-        assert_eq!((tracking.eta_min, tracking.eta_max), (0.05, 0.4));
+        // Tabular: the Bellman law's range [η0/4, 4·η0]; vector sessions: the noise floor η0/2.
+        assert_eq!((tracking.eta_min, tracking.eta_max), (0.025, 0.4));
+        let vector = SessionConfig::resolve(&input(
+            r#"{"preset":"tracking","eta0":0.1,"features":{"vector":{"dim":2}}}"#,
+        ))
+        .unwrap();
+        assert_eq!((vector.eta_min, vector.eta_max), (0.05, 0.4));
         assert_eq!((tracking.nu_min, tracking.nu_max), (5e-3, 5e-3));
         assert_eq!(tracking.lambda_max, 1e-4);
         assert_eq!(tracking.minibatch, 0);

@@ -7,6 +7,7 @@
 //!   transitions with step ≤ tick, never on how the stream was cut into batches.
 
 pub mod batch;
+pub mod bellman;
 pub mod config;
 pub mod error;
 pub mod features;

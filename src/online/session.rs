@@ -604,7 +604,24 @@ impl Session {
             dp.push(d.dp);
             w.push(d.visits);
         }
-        self.tracker.update(&stats, &self.config, t);
+        // The Bellman magnitude is solved only where it is read (its cost is per tick).
+        let q_ratio = if self.config.policy == Policy::Tracking {
+            self.windows
+                .model_view(crate::online::bellman::MAX_PAIRS)
+                .and_then(|view| {
+                    crate::online::bellman::q_ratio(
+                        &view,
+                        &keys,
+                        &stats,
+                        self.config.gamma,
+                        self.config.seed,
+                        t,
+                    )
+                })
+        } else {
+            None
+        };
+        self.tracker.update(&stats, q_ratio, &self.config, t);
         let c = &self.config;
         (
             aggregate(&mut dr, &w, c.key_aggregate, c.key_quantile),

@@ -38,6 +38,7 @@ use rustc_hash::FxHashMap;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use crate::online::bellman::QReading;
 use crate::online::config::{Features, SessionConfig};
 use crate::online::schedule::Params;
 use crate::online::window::KeyStats;
@@ -65,8 +66,20 @@ pub struct DriftSignal {
     pub z: Option<f64>,
     pub z_reward: Option<f64>,
     pub z_transition: Option<f64>,
-    /// ρ = (drift per visit)² / per-sample variance at this tick.
+    /// ρ = (drift per visit)² / per-sample variance at this tick: ρ_Q for a tabular session
+    /// whose model was solved (`q_ratio`), else the larger of the rewards' and the next states'.
     pub ratio: Option<f64>,
+    /// Tabular sessions: ρ_Q, the drift of the action values per visit against the TD target's
+    /// noise (module `bellman`); null for vector sessions, models above `bellman::MAX_PAIRS`
+    /// pairs, or no eligible key.
+    #[serde(default)]
+    pub q_ratio: Option<f64>,
+    /// Its upper end, the largest drift the windows cannot rule out (`bellman::QReading`), and
+    /// that upper end's EMA: the noise response of a tabular session reads it.
+    #[serde(default)]
+    pub q_ratio_upper: Option<f64>,
+    #[serde(default)]
+    pub smoothed_q_ratio_upper: f64,
     /// The EMA of z and of ρ over the ticks where they were defined.
     pub smoothed_z: f64,
     pub smoothed_ratio: f64,
@@ -96,6 +109,9 @@ impl Default for DriftSignal {
             z_reward: None,
             z_transition: None,
             ratio: None,
+            q_ratio: None,
+            q_ratio_upper: None,
+            smoothed_q_ratio_upper: 0.0,
             smoothed_z: 0.0,
             smoothed_ratio: 0.0,
             gain: 0.0,
@@ -272,8 +288,15 @@ fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
 }
 
 impl Tracker {
-    /// Update the signal with tick `step`'s keys and return it.
-    pub fn update(&mut self, keys: &[KeyStats], config: &SessionConfig, step: u64) -> &DriftSignal {
+    /// Update the signal with tick `step`'s keys (and, for a tabular session, ρ_Q from
+    /// `bellman::q_ratio`) and return it.
+    pub fn update(
+        &mut self,
+        keys: &[KeyStats],
+        q: Option<QReading>,
+        config: &SessionConfig,
+        step: u64,
+    ) -> &DriftSignal {
         let noise = self.noise_ratio(keys);
         let r = measure(keys.iter().copied());
         let beta = config.drift_beta;
@@ -282,7 +305,9 @@ impl Tracker {
         s.z_reward = r.z_reward;
         s.z_transition = r.z_transition;
         s.z = max_opt(r.z_reward, r.z_transition);
-        s.ratio = max_opt(r.ratio_reward, r.ratio_transition);
+        s.q_ratio = q.map(|q| q.ratio);
+        s.q_ratio_upper = q.map(|q| q.upper);
+        s.ratio = s.q_ratio.or(max_opt(r.ratio_reward, r.ratio_transition));
         if let Some(z) = s.z {
             // The first defined tick starts the EMA at its value rather than at 0, so that a
             // stream that drifts from the start is not held back by an arbitrary prior.
@@ -300,6 +325,14 @@ impl Tracker {
                 rho
             } else {
                 beta * s.smoothed_ratio + (1.0 - beta) * rho
+            };
+        }
+        if let Some(upper) = s.q_ratio_upper {
+            let upper = upper.min(1e6);
+            s.smoothed_q_ratio_upper = if self.defined <= 1 {
+                upper
+            } else {
+                beta * s.smoothed_q_ratio_upper + (1.0 - beta) * upper
             };
         }
         s.gain = (4.0 * s.smoothed_ratio).cbrt().min(1.0);
@@ -390,28 +423,49 @@ impl Tracker {
     }
 }
 
-/// The parameters the policy asks for: base while both dead bands hold; otherwise η from the
-/// tracking gain (never below η0), times the noise multiplier, inside its bounds, and the budget
-/// scaled by the drift's multiplier.
+/// The parameters the policy asks for: base while both dead bands hold; otherwise, for a
+/// tabular session whose model was solved, η = κ·(4ρ̃_Q)^{1/3} inside its bounds (above or below
+/// base: the TD target's noise is in ρ_Q, so the noise multiplier is not applied again); for
+/// the others η from the tracking gain (never below η0) times the noise multiplier. The budget is scaled by the drift's multiplier, never below
+/// its base.
 pub fn target_params(config: &SessionConfig, signal: &DriftSignal) -> Params {
     let c = config;
     let base = base_params(c);
     if !signal.detected && signal.noise_multiplier >= 1.0 {
         return base;
     }
-    // A per-visit gain above 1 overshoots every target, so the tracking step never asks for one;
-    // drift alone never lowers the step (the noise multiplier does that).
-    let drift_eta = match (signal.detected, signal.ratio_reference) {
-        (false, _) => c.eta0,
-        // Tabular: η is the per-visit gain, so the tracking gain is the step itself.
-        (true, None) => (c.kappa * signal.gain).min(1.0),
-        // Vector: the same law relative to the stream the base was chosen on.
-        (true, Some(reference)) => c.eta0 * (signal.smoothed_ratio / reference).cbrt(),
-    }
-    .max(c.eta0)
-    .min(c.eta_max);
-    let eta = (drift_eta * signal.noise_multiplier).clamp(c.eta_min, c.eta_max);
-    let budget = (c.budget0 as f64 * drift_eta / c.eta0)
+    let bellman = signal.q_ratio.is_some() && signal.ratio_reference.is_none();
+    // A per-visit gain above 1 overshoots every target, so the tracking step never asks for one.
+    // Either band left means the stream is no longer the one the base was chosen on; the
+    // Bellman law then gives the step for the drift and the noise it measures now.
+    let (drift_eta, eta) = if bellman && signal.detected {
+        let eta = (c.kappa * signal.gain).min(1.0).clamp(c.eta_min, c.eta_max);
+        (eta, eta)
+    } else if bellman {
+        // Noise without detected drift: the tracking step of the largest drift the windows
+        // cannot rule out, never above base (noise alone does not raise the step).
+        let upper = (4.0 * signal.smoothed_q_ratio_upper).cbrt().min(1.0);
+        let eta = (c.kappa * upper).min(1.0).min(c.eta0).max(c.eta_min);
+        (c.eta0, eta)
+    } else {
+        // Drift read from the windows alone never lowers the step (the noise multiplier does).
+        let drift_eta = match (signal.detected, signal.ratio_reference) {
+            (false, _) => c.eta0,
+            // Tabular: η is the per-visit gain, so the tracking gain is the step itself.
+            (true, None) => (c.kappa * signal.gain).min(1.0),
+            // Vector: the same law relative to the stream the base was chosen on.
+            (true, Some(reference)) => c.eta0 * (signal.smoothed_ratio / reference).cbrt(),
+        }
+        .max(c.eta0)
+        .min(c.eta_max);
+        // The noise response's own floor (a tabular session's η_min is the Bellman law's).
+        let floor = c.eta_min.max(c.eta0 / c.eta_range_down).min(c.eta0);
+        (
+            drift_eta,
+            (drift_eta * signal.noise_multiplier).clamp(floor, c.eta_max),
+        )
+    };
+    let budget = (c.budget0 as f64 * drift_eta.max(c.eta0) / c.eta0)
         .round()
         .min(c.budget_max as f64) as u32;
     Params {
@@ -509,7 +563,7 @@ mod tests {
     #[test]
     fn eta_moves_only_past_its_hysteresis_and_always_returns_to_base() {
         let c = SessionConfig::resolve(
-            &serde_json::from_str(r#"{"preset":"tracking","eta0":0.1}"#).unwrap(),
+            &serde_json::from_str(r#"{"preset":"tracking","eta0":0.1,"kappa":3}"#).unwrap(),
         )
         .unwrap();
         let base = base_params(&c);
@@ -564,16 +618,16 @@ mod tests {
         let c = SessionConfig::resolve(&serde_json::from_str(r#"{"preset":"tracking"}"#).unwrap())
             .unwrap();
         let mut t = Tracker::default();
-        let s = t.update(&[keyed(1, 1.0), keyed(2, 3.0)], &c, 0);
+        let s = t.update(&[keyed(1, 1.0), keyed(2, 3.0)], None, &c, 0);
         assert_eq!(s.noise_ratio, Some(1.0));
         assert_eq!(s.noise_multiplier, 1.0);
         // Both variances ×4 (weights 20 each): k = 4; EMA 0.7·1 + 0.3·4 = 1.9, inside the band.
-        let s = t.update(&[keyed(1, 4.0), keyed(2, 12.0)], &c, 0);
+        let s = t.update(&[keyed(1, 4.0), keyed(2, 12.0)], None, &c, 0);
         assert!((s.noise_ratio.unwrap() - 4.0).abs() < 1e-12);
         assert!((s.smoothed_noise_ratio - 1.9).abs() < 1e-12);
         assert_eq!(s.noise_multiplier, 1.0);
         // A third key enters with its own reference and counts as unchanged: k = (80+80+20)/(60).
-        let s = t.update(&[keyed(1, 4.0), keyed(2, 12.0), keyed(3, 1.0)], &c, 0);
+        let s = t.update(&[keyed(1, 4.0), keyed(2, 12.0), keyed(3, 1.0)], None, &c, 0);
         let k = (20.0 * 4.0 + 20.0 * 12.0 + 20.0) / (20.0 * 1.0 + 20.0 * 3.0 + 20.0);
         let smoothed = 0.7 * 1.9 + 0.3 * k;
         assert!((s.smoothed_noise_ratio - smoothed).abs() < 1e-12);
@@ -581,9 +635,9 @@ mod tests {
         assert_eq!(t.reference.len(), 3);
         // Rewards scaled by 100: the same ratio.
         let mut u = Tracker::default();
-        u.update(&[keyed(1, 1e4), keyed(2, 3e4)], &c, 0);
+        u.update(&[keyed(1, 1e4), keyed(2, 3e4)], None, &c, 0);
         assert!(
-            (u.update(&[keyed(1, 4e4), keyed(2, 12e4)], &c, 0)
+            (u.update(&[keyed(1, 4e4), keyed(2, 12e4)], None, &c, 0)
                 .noise_ratio
                 .unwrap()
                 - 4.0)
@@ -599,8 +653,8 @@ mod tests {
         let c = SessionConfig::resolve(&serde_json::from_str(r#"{"preset":"tracking"}"#).unwrap())
             .unwrap();
         let mut live = Tracker::default();
-        live.update(&[keyed(1, 1.0), keyed(2, 3.0)], &c, 0);
-        live.update(&[keyed(2, 5.0), keyed(3, 0.5)], &c, 0);
+        live.update(&[keyed(1, 1.0), keyed(2, 3.0)], None, &c, 0);
+        live.update(&[keyed(2, 5.0), keyed(3, 0.5)], None, &c, 0);
         let mut image = Vec::new();
         ciborium::into_writer(&live, &mut image).unwrap();
         let mut back: Tracker = ciborium::from_reader(&image[..]).unwrap();
@@ -612,8 +666,8 @@ mod tests {
             vec![keyed(1, 2.0), keyed(3, 1.5), keyed(4, 7.0)],
             vec![keyed(4, 1.0), keyed(2, 9.0), keyed(1, 0.25)],
         ] {
-            let a = live.update(&keys, &c, 0).clone();
-            let b = back.update(&keys, &c, 0).clone();
+            let a = live.update(&keys, None, &c, 0).clone();
+            let b = back.update(&keys, None, &c, 0).clone();
             assert_eq!(
                 a.noise_ratio.map(f64::to_bits),
                 b.noise_ratio.map(f64::to_bits)
@@ -677,15 +731,16 @@ mod tests {
     #[test]
     fn noise_lowers_eta_to_its_floor_and_leaves_the_budget() {
         let c = SessionConfig::resolve(
-            &serde_json::from_str(r#"{"preset":"tracking","eta0":0.1}"#).unwrap(),
+            &serde_json::from_str(r#"{"preset":"tracking","eta0":0.1,"kappa":3}"#).unwrap(),
         )
         .unwrap();
-        assert!((c.eta_min - 0.05).abs() < 1e-15);
+        // The session's floor is the Bellman law's (η0/4); the noise response keeps η0/2.
+        assert!((c.eta_min - 0.025).abs() < 1e-15);
         let mut t = Tracker::default();
         // Deterministic rewards at first, noisy later: the largest ratio, η at eta0/2.
-        t.update(&[keyed(1, 0.0), keyed(2, 0.0)], &c, 0);
+        t.update(&[keyed(1, 0.0), keyed(2, 0.0)], None, &c, 0);
         for _ in 0..3 {
-            t.update(&[keyed(1, 0.5), keyed(2, 0.0)], &c, 0);
+            t.update(&[keyed(1, 0.5), keyed(2, 0.0)], None, &c, 0);
         }
         assert_eq!(t.signal.noise_ratio, Some(MAX_NOISE_RATIO));
         assert!(!t.signal.detected);
@@ -750,9 +805,69 @@ mod tests {
             vmp_o: 0.1,
             ..stats(10.0, 1.0, 1.0, 1.0)
         };
-        t.update(&[moved()], &held, 500);
+        t.update(&[moved()], None, &held, 500);
         assert_eq!(t.signal.ratio_reference, None);
-        t.update(&[moved()], &held, 1000);
+        t.update(&[moved()], None, &held, 1000);
         assert_eq!(t.signal.ratio_reference, Some(t.signal.smoothed_ratio));
+    }
+
+    fn tracking(body: &str) -> SessionConfig {
+        SessionConfig::resolve(&serde_json::from_str(body).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn a_solved_model_moves_eta_both_ways_inside_its_range() {
+        let c = tracking(r#"{"preset":"tracking","eta0":0.2,"budget0":10}"#);
+        assert_eq!((c.eta_min, c.eta_max), (0.05, 0.8));
+        let moved = [stats(50.0, 1.0, 0.0, 0.25)];
+        let small = QReading {
+            ratio: 1e-6,
+            upper: 1e-5,
+        };
+        let mut t = Tracker::default();
+        for _ in 0..3 {
+            t.update(&moved, Some(small), &c, 0);
+        }
+        assert!(t.signal.detected);
+        assert_eq!(t.signal.q_ratio, Some(1e-6));
+        // κ·(4·10⁻⁶)^{1/3} = 0.032 is below η0/4: the floor, and the budget stays at base.
+        let p = target_params(&c, &t.signal);
+        assert_eq!((p.eta, p.budget), (0.05, 10));
+        let large = QReading {
+            ratio: 0.01,
+            upper: 0.02,
+        };
+        for _ in 0..200 {
+            t.update(&moved, Some(large), &c, 0);
+        }
+        let p = target_params(&c, &t.signal);
+        let want = 2.0 * (0.04f64).cbrt();
+        assert!((p.eta - want).abs() < 1e-9, "{} vs {want}", p.eta);
+        assert_eq!(p.budget, (10.0 * want / 0.2).round() as u32);
+        assert_eq!((p.nu, p.lambda, p.depth), (c.nu0, c.lambda0, c.depth0));
+    }
+
+    #[test]
+    fn noise_alone_lowers_eta_only_to_the_drift_it_cannot_rule_out() {
+        let c = tracking(r#"{"preset":"tracking","eta0":0.1}"#);
+        let run = |upper: f64| {
+            let q = QReading { ratio: 0.0, upper };
+            let mut t = Tracker::default();
+            t.update(&[keyed(1, 0.0), keyed(2, 0.0)], Some(q), &c, 0);
+            for _ in 0..3 {
+                t.update(&[keyed(1, 0.5), keyed(2, 0.0)], Some(q), &c, 0);
+            }
+            assert!(!t.signal.detected);
+            assert!(t.signal.noise_multiplier < 1.0);
+            target_params(&c, &t.signal)
+        };
+        // A drift of ρ ≤ 10⁻³ cannot be ruled out: its step 2·(4·10⁻³)^{1/3} = 0.32 is above
+        // base, so the step stays at base.
+        assert_eq!(run(1e-3).eta, 0.1);
+        // ρ ≤ 10⁻⁶: the step 2·(4·10⁻⁶)^{1/3} = 0.032, above the floor η0/4.
+        let eta = run(1e-6).eta;
+        assert!((eta - 2.0 * (4e-6f64).cbrt()).abs() < 1e-12, "{eta}");
+        // ρ ≤ 10⁻⁹: the floor.
+        assert_eq!(run(1e-9).eta, 0.025);
     }
 }

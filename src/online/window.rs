@@ -122,6 +122,30 @@ pub struct KeyDrift {
     pub visits: f64,
 }
 
+/// A tabular session's windows as an empirical model (what `bellman` solves): per key slot its
+/// key and per-window counts and reward sums (None for a free slot), and every live (key, next
+/// state) pair with its per-window counts.
+#[derive(Clone, Debug, Default)]
+pub struct ModelView {
+    pub keys: Vec<Option<ModelKey>>,
+    pub pairs: Vec<ModelPair>,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct ModelKey {
+    pub key: u64,
+    pub n: [u64; 2],
+    pub sum_r: [f64; 2],
+    pub sum_rr: [f64; 2],
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct ModelPair {
+    pub key_slot: u32,
+    pub next: u64,
+    pub c: [u64; 2],
+}
+
 /// (key, next state) → (key slot, next-state slot) of a tabular session's live pairs: a cache in
 /// front of `key_index` and `next_index`, so that appending a transition of a pair already in
 /// the ring takes one look-up instead of two. It holds no state of its own: it is not
@@ -385,6 +409,37 @@ impl Windows {
 
     pub fn live_keys(&self) -> u64 {
         self.key_index.len() as u64
+    }
+
+    /// The windows as an empirical model (index 0 is R, 1 is O), or None for a vector session
+    /// or one with more than `max_pairs` live (key, next state) pairs.
+    pub fn model_view(&self, max_pairs: usize) -> Option<ModelView> {
+        if !self.tabular || self.next_index.len() > max_pairs {
+            return None;
+        }
+        let keys = self
+            .accs
+            .iter()
+            .map(|a| {
+                (a.refs > 0).then_some(ModelKey {
+                    key: a.key,
+                    n: a.n,
+                    sum_r: a.sum_r,
+                    sum_rr: a.sum_rr,
+                })
+            })
+            .collect();
+        let pairs = self
+            .next_accs
+            .iter()
+            .filter(|p| p.refs > 0)
+            .map(|p| ModelPair {
+                key_slot: (p.packed >> 32) as u32,
+                next: p.packed & 0xffff_ffff,
+                c: p.c,
+            })
+            .collect();
+        Some(ModelView { keys, pairs })
     }
 
     /// Bytes held by the ring, the key tables and the accumulators.
