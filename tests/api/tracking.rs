@@ -94,15 +94,16 @@ async fn a_drift_raises_eta_inside_its_safe_range_and_nothing_else() {
     let stream = drifting_stream(12_000, 3, 5e-4, 4_000);
     let (created, history) = run(&app, tracking_config(0.02), &stream).await;
     let config = &created["config"];
-    // The floor eta0/2 belongs to the noise response; a drift alone never goes below base.
-    assert_eq!(f(&config["eta_min"]), 0.01);
+    // A tabular session's range is the Bellman law's, [eta0/4, 4·eta0].
+    assert_eq!(f(&config["eta_min"]), 0.005);
     assert_eq!(f(&config["eta_max"]), 0.08);
     let last = history.last().expect("ticks");
     assert_eq!(last["proxies"]["drift"]["detected"], true, "{last}");
     assert!(f(&last["eta"]) > 0.02, "{last}");
+    assert!(f(&last["proxies"]["drift"]["q_ratio"]) > 0.0, "{last}");
     for entry in &history {
         let eta = f(&entry["eta"]);
-        assert!((0.02..=0.08).contains(&eta), "eta {eta}");
+        assert!((0.005..=0.08).contains(&eta), "eta {eta}");
         assert_eq!(entry["proxies"]["drift"]["noise_multiplier"], 1.0);
         assert_eq!(entry["nu"], created["schedule"]["nu"]);
         assert_eq!(entry["lambda"], created["schedule"]["lambda"]);
@@ -199,10 +200,8 @@ async fn weights_make_the_quantile_gap_follow_the_visited_states() {
     assert_eq!(answer["error"]["field"], "weights");
 }
 
-#[tokio::test]
-async fn rewards_that_grow_noisier_lower_eta_to_its_floor_and_nothing_else() {
-    let app = spawn_app().await;
-    // The same means throughout; from step 6,000 the noise is 4× larger (variance ×16).
+/// The same means throughout; from step 6,000 the noise is 4× larger (variance ×16).
+fn noisier_stream() -> Vec<Transition> {
     let mut stream = noisy_stream(8, 2, 16_000, 11, 0.0);
     for x in &mut stream {
         let mean = x.s as f64 * 0.1 + x.a as f64 * 0.05;
@@ -210,30 +209,60 @@ async fn rewards_that_grow_noisier_lower_eta_to_its_floor_and_nothing_else() {
             x.r = mean + 4.0 * (x.r - mean);
         }
     }
-    let (created, history) = run(&app, tracking_config(0.04), &stream).await;
-    let base = &created["schedule"];
-    for entry in history.iter().filter(|e| f(&e["tick"]) <= 6_000.0) {
-        assert_eq!(entry["version"], 0, "tick {}", entry["tick"]);
-    }
-    let last = history.last().expect("ticks");
-    let drift = &last["proxies"]["drift"];
-    assert!(f(&drift["smoothed_noise_ratio"]) > 8.0, "{drift}");
-    // At (or within the η hysteresis of) the floor eta0/2.
-    let eta = f(&last["eta"]);
-    assert!((0.02..=0.02 * 1.2).contains(&eta), "{last}");
-    for p in ["nu", "lambda", "depth", "budget"] {
-        assert_eq!(last[p], base[p], "{p}");
-    }
-    for entry in &history {
-        let eta = f(&entry["eta"]);
+    stream
+}
+
+/// Noise alone lowers η only to the tracking step of the largest drift of Q the windows cannot
+/// rule out, never above base, and moves nothing else. At the default horizon (γ = 0.99) the
+/// noise the windows leave in Q is far larger than in the rewards and leaves room for a drift
+/// that needs the base; with γ = 0 (a bandit) Q is the reward, the bound is tight and η falls
+/// below base.
+#[tokio::test]
+async fn rewards_that_grow_noisier_lower_eta_only_as_far_as_the_drift_allows() {
+    let app = spawn_app().await;
+    let stream = noisier_stream();
+    let mut lowest = vec![];
+    for gamma in [0.99, 0.0] {
+        let mut config = tracking_config(0.04);
+        // 125 visits per key and window: enough for the bound to be tight at γ = 0.
+        config["gamma"] = json!(gamma);
+        config["w1"] = json!(2000);
+        config["w2"] = json!(4000);
+        let (created, history) = run(&app, config, &stream).await;
+        let base = &created["schedule"];
+        for entry in history.iter().filter(|e| f(&e["tick"]) <= 6_000.0) {
+            assert_eq!(entry["version"], 0, "tick {}", entry["tick"]);
+        }
+        let last = history.last().expect("ticks");
+        let drift = &last["proxies"]["drift"];
+        assert!(f(&drift["smoothed_noise_ratio"]) > 8.0, "{drift}");
+        assert_eq!(drift["detected"], false, "{drift}");
+        for p in ["nu", "lambda", "depth", "budget"] {
+            assert_eq!(last[p], base[p], "{p}");
+        }
+        for entry in &history {
+            let eta = f(&entry["eta"]);
+            assert!(
+                (0.01..=0.04).contains(&eta),
+                "eta {eta} at tick {}",
+                entry["tick"]
+            );
+        }
+        let updates = history.iter().filter(|e| e["applied"] == true).count();
+        assert!(updates <= 5, "{updates} updates");
+        // What the step is, from the reported upper end: κ·(4·ρ̃_up)^{1/3} within [η0/4, η0],
+        // within the η hysteresis.
+        let upper = f(&drift["smoothed_q_ratio_upper"]);
+        let want = (2.0 * (4.0 * upper).cbrt()).clamp(0.01, 0.04);
+        let eta = f(&last["eta"]);
         assert!(
-            (0.02..=0.04).contains(&eta),
-            "eta {eta} at tick {}",
-            entry["tick"]
+            (eta / want).ln().abs() <= 1.2f64.ln() + 1e-9,
+            "{eta} vs {want}: {last}"
         );
+        lowest.push(eta);
     }
-    let updates = history.iter().filter(|e| e["applied"] == true).count();
-    assert!(updates <= 5, "{updates} updates");
+    assert_eq!(lowest[0], 0.04, "γ = 0.99 keeps the base");
+    assert!(lowest[1] < 0.035, "γ = 0 lowers η: {lowest:?}");
 }
 
 /// A stationary but autocorrelated vector stream (a trajectory crossing a cell of a continuous
