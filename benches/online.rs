@@ -141,6 +141,39 @@ fn bench_tick(c: &mut Criterion) {
     group.finish();
 }
 
+fn bench_tracking_tick(c: &mut Criterion) {
+    // The `tracking` preset solves each window's empirical model at every tick (tabular
+    // sessions): 400 keys, 1,200 (key, next state) pairs. h = 512 makes a batch of 4,096 close
+    // eight ticks, so the time per batch over eight is the time per tick plus the ingest.
+    let mut group = c.benchmark_group("tick_tracking");
+    group
+        .measurement_time(Duration::from_secs(5))
+        .sample_size(10);
+    for (name, gamma) in [("gamma_0.9", 0.9), ("gamma_0.99", 0.99)] {
+        let mut s = session(
+            json!({"preset": "tracking", "h": 512, "w1": 2048, "w2": 6144,
+                                   "gamma": gamma}),
+        );
+        for b in tabular_batches(3, 5) {
+            s.ingest(TransitionBatch { ..b }).unwrap();
+        }
+        let batches = tabular_batches(2, 6);
+        let mut i = 0;
+        group.throughput(Throughput::Elements((BATCH / 512) as u64));
+        group.bench_function(name, |bench| {
+            bench.iter_batched(
+                || {
+                    i += 1;
+                    batches[i % batches.len()].clone()
+                },
+                |b| s.ingest(b).unwrap(),
+                BatchSize::SmallInput,
+            )
+        });
+    }
+    group.finish();
+}
+
 fn bench_memory(_: &mut Criterion) {
     // Not a timing: report memory per session at full windows against the raw transitions.
     let mut s = session(json!({}));
@@ -170,5 +203,11 @@ fn bench_memory(_: &mut Criterion) {
     );
 }
 
-criterion_group!(benches, bench_ingest, bench_tick, bench_memory);
+criterion_group!(
+    benches,
+    bench_ingest,
+    bench_tick,
+    bench_tracking_tick,
+    bench_memory
+);
 criterion_main!(benches);

@@ -243,23 +243,21 @@ pub fn q_ratio(
         // (the operator's rows are stochastic), and the solve works at the rewards' spread.
         let c =
             (0..keys).map(|k| m.n[k] * m.mean[k]).sum::<f64>() / m.n.iter().sum::<f64>().max(1.0);
-        let mut b = vec![0.0; keys];
-        for k in 0..keys {
-            b[k] = m.mean[k] - c;
-        }
+        let b: Vec<f64> = m.mean.iter().map(|r| r - c).collect();
         let (x0, vv) = m.solve(&b, 1, gamma);
         let s = m.state_n.len();
         let (v, vbar) = (&vv[..s], vv[s]);
-        let mut sy2 = vec![0.0; keys];
-        for k in 0..keys {
-            let (mut m1, mut m2) = (0.0, 0.0);
-            for &(t, p) in &m.next[m.row_start[k]..m.row_start[k + 1]] {
-                let val = if t == ABSENT { vbar } else { v[t as usize] };
-                m1 += p * val;
-                m2 += p * val * val;
-            }
-            sy2[k] = m.var[k] + gamma * gamma * (m2 - m1 * m1).max(0.0);
-        }
+        let sy2: Vec<f64> = (0..keys)
+            .map(|k| {
+                let (mut m1, mut m2) = (0.0, 0.0);
+                for &(t, p) in &m.next[m.row_start[k]..m.row_start[k + 1]] {
+                    let val = if t == ABSENT { vbar } else { v[t as usize] };
+                    m1 += p * val;
+                    m2 += p * val * val;
+                }
+                m.var[k] + gamma * gamma * (m2 - m1 * m1).max(0.0)
+            })
+            .collect();
         // Hutchinson probes of Σ_j M²_kj·σ²_y,j/n_j.
         let mut pb = vec![0.0; keys * PROBES];
         for k in 0..keys {
@@ -441,11 +439,12 @@ mod tests {
                 .max_by(|&a, &b| m[a][c].abs().total_cmp(&m[b][c].abs()))
                 .unwrap();
             m.swap(c, piv);
-            for r in 0..k {
+            let pivot = m[c].clone();
+            for (r, row) in m.iter_mut().enumerate() {
                 if r != c {
-                    let f = m[r][c] / m[c][c];
-                    for j in c..=k {
-                        m[r][j] -= f * m[c][j];
+                    let f = row[c] / pivot[c];
+                    for (x, p) in row[c..].iter_mut().zip(&pivot[c..]) {
+                        *x -= f * p;
                     }
                 }
             }
