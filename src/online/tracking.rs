@@ -442,10 +442,14 @@ pub fn target_params(config: &SessionConfig, signal: &DriftSignal) -> Params {
         let eta = (c.kappa * signal.gain).min(1.0).clamp(c.eta_min, c.eta_max);
         (eta, eta)
     } else if bellman {
-        // Noise without detected drift: the tracking step of the largest drift the windows
-        // cannot rule out, never above base (noise alone does not raise the step).
-        let upper = (4.0 * signal.smoothed_q_ratio_upper).cbrt().min(1.0);
-        let eta = (c.kappa * upper).min(1.0).min(c.eta0).max(c.eta_min);
+        // Noise without detected drift lowers the step by the noise multiplier, as for every
+        // session, but only as far as the tracking step of the largest drift the windows cannot
+        // rule out; never above base (noise alone does not raise the step).
+        let upper = (c.kappa * (4.0 * signal.smoothed_q_ratio_upper).cbrt()).min(1.0);
+        let eta = (c.eta0 * signal.noise_multiplier)
+            .max(upper)
+            .min(c.eta0)
+            .max(c.eta_min);
         (c.eta0, eta)
     } else {
         // Drift read from the windows alone never lowers the step (the noise multiplier does).
@@ -848,7 +852,7 @@ mod tests {
     }
 
     #[test]
-    fn noise_alone_lowers_eta_only_to_the_drift_it_cannot_rule_out() {
+    fn noise_alone_lowers_eta_by_its_multiplier_and_only_to_the_drift_it_cannot_rule_out() {
         let c = tracking(r#"{"preset":"tracking","eta0":0.1}"#);
         let run = |upper: f64| {
             let q = QReading { ratio: 0.0, upper };
@@ -869,5 +873,17 @@ mod tests {
         assert!((eta - 2.0 * (4e-6f64).cbrt()).abs() < 1e-12, "{eta}");
         // ρ ≤ 10⁻⁹: the floor.
         assert_eq!(run(1e-9).eta, 0.025);
+        // Noise just past its band lowers the step by its multiplier, not to the drift's step:
+        // the response starts continuously at the band's edge.
+        let mild = DriftSignal {
+            q_ratio: Some(0.0),
+            q_ratio_upper: Some(1e-9),
+            smoothed_q_ratio_upper: 1e-9,
+            smoothed_noise_ratio: 2.2,
+            noise_multiplier: (2.0f64 / 2.2).cbrt(),
+            ..DriftSignal::default()
+        };
+        let eta = target_params(&c, &mild).eta;
+        assert!((eta - 0.1 * (2.0f64 / 2.2).cbrt()).abs() < 1e-15, "{eta}");
     }
 }

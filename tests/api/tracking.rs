@@ -212,8 +212,8 @@ fn noisier_stream() -> Vec<Transition> {
     stream
 }
 
-/// Noise alone lowers η only to the tracking step of the largest drift of Q the windows cannot
-/// rule out, never above base, and moves nothing else. At the default horizon (γ = 0.99) the
+/// Noise alone lowers η by its multiplier, but only to the tracking step of the largest drift
+/// of Q the windows cannot rule out, never above base, and moves nothing else. At the default horizon (γ = 0.99) the
 /// noise the windows leave in Q is far larger than in the rewards and leaves room for a drift
 /// that needs the base; with γ = 0 (a bandit) Q is the reward, the bound is tight and η falls
 /// below base.
@@ -250,10 +250,11 @@ async fn rewards_that_grow_noisier_lower_eta_only_as_far_as_the_drift_allows() {
         }
         let updates = history.iter().filter(|e| e["applied"] == true).count();
         assert!(updates <= 5, "{updates} updates");
-        // What the step is, from the reported upper end: κ·(4·ρ̃_up)^{1/3} within [η0/4, η0],
-        // within the η hysteresis.
+        // What the step is, from what the answer reports: η0·m, but not below κ·(4·ρ̃_up)^{1/3},
+        // within [η0/4, η0] and the η hysteresis.
         let upper = f(&drift["smoothed_q_ratio_upper"]);
-        let want = (2.0 * (4.0 * upper).cbrt()).clamp(0.01, 0.04);
+        let by_noise = 0.04 * f(&drift["noise_multiplier"]);
+        let want = by_noise.max(2.0 * (4.0 * upper).cbrt()).clamp(0.01, 0.04);
         let eta = f(&last["eta"]);
         assert!(
             (eta / want).ln().abs() <= 1.2f64.ln() + 1e-9,
