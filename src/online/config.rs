@@ -381,7 +381,8 @@ config_fields! {
     g2: f64 = 1.0,
     #[schema(minimum = 0.0)]
     g3: f64 = 0.05,
-    /// The trainer's discount; used only for the geometric load.
+    /// The trainer's discount: the geometric load, and under `tracking` the horizon of a
+    /// tabular session's Bellman magnitude.
     #[schema(minimum = 0.0, exclusive_maximum = 1.0)]
     gamma: f64 = 0.99,
     /// Regime label thresholds on the smoothed proxies (App. B rule of thumb).
