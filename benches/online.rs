@@ -107,27 +107,27 @@ fn bench_ingest(c: &mut Criterion) {
     group.finish();
 }
 
-fn bench_tick(c: &mut Criterion) {
-    // h = 1 makes every transition a tick: the per-tick cost at full default windows.
-    let mut group = c.benchmark_group("tick");
+/// Time `ingest` of 4,096-row tabular batches into each configured session, warmed to full
+/// windows; `per_batch` is the throughput unit each batch counts for.
+fn bench_sessions(
+    c: &mut Criterion,
+    group: &str,
+    cases: &[(&str, serde_json::Value)],
+    per_batch: u64,
+) {
+    let mut group = c.benchmark_group(group);
     group
-        .measurement_time(Duration::from_secs(3))
+        .measurement_time(Duration::from_secs(5))
         .sample_size(10);
-    for (name, cfg) in [
-        ("tabular_minibatch256", json!({"h": 1, "w2": 15000})),
-        (
-            "tabular_all_keys",
-            json!({"h": 1, "w2": 15000, "minibatch": 0}),
-        ),
-    ] {
-        let mut s = session(cfg);
+    for (name, cfg) in cases {
+        let mut s = session(cfg.clone());
         for b in tabular_batches(3, 5) {
-            s.ingest(TransitionBatch { ..b }).unwrap();
+            s.ingest(b).unwrap();
         }
         let batches = tabular_batches(2, 6);
         let mut i = 0;
-        group.throughput(Throughput::Elements(BATCH as u64));
-        group.bench_function(name, |bench| {
+        group.throughput(Throughput::Elements(per_batch));
+        group.bench_function(*name, |bench| {
             bench.iter_batched(
                 || {
                     i += 1;
@@ -141,37 +141,25 @@ fn bench_tick(c: &mut Criterion) {
     group.finish();
 }
 
+fn bench_tick(c: &mut Criterion) {
+    // h = 1 makes every transition a tick: the per-tick cost at full default windows.
+    let cases = [
+        ("tabular_minibatch256", json!({"h": 1, "w2": 15000})),
+        (
+            "tabular_all_keys",
+            json!({"h": 1, "w2": 15000, "minibatch": 0}),
+        ),
+    ];
+    bench_sessions(c, "tick", &cases, BATCH as u64);
+}
+
 fn bench_tracking_tick(c: &mut Criterion) {
     // The `tracking` preset solves each window's empirical model at every tick (tabular
     // sessions): 400 keys, 1,200 (key, next state) pairs. h = 512 makes a batch of 4,096 close
     // eight ticks, so the time per batch over eight is the time per tick plus the ingest.
-    let mut group = c.benchmark_group("tick_tracking");
-    group
-        .measurement_time(Duration::from_secs(5))
-        .sample_size(10);
-    for (name, gamma) in [("gamma_0.9", 0.9), ("gamma_0.99", 0.99)] {
-        let mut s = session(
-            json!({"preset": "tracking", "h": 512, "w1": 2048, "w2": 6144,
-                                   "gamma": gamma}),
-        );
-        for b in tabular_batches(3, 5) {
-            s.ingest(TransitionBatch { ..b }).unwrap();
-        }
-        let batches = tabular_batches(2, 6);
-        let mut i = 0;
-        group.throughput(Throughput::Elements((BATCH / 512) as u64));
-        group.bench_function(name, |bench| {
-            bench.iter_batched(
-                || {
-                    i += 1;
-                    batches[i % batches.len()].clone()
-                },
-                |b| s.ingest(b).unwrap(),
-                BatchSize::SmallInput,
-            )
-        });
-    }
-    group.finish();
+    let tracking = |gamma: f64| json!({"preset": "tracking", "h": 512, "w1": 2048, "w2": 6144, "gamma": gamma});
+    let cases = [("gamma_0.9", tracking(0.9)), ("gamma_0.99", tracking(0.99))];
+    bench_sessions(c, "tick_tracking", &cases, (BATCH / 512) as u64);
 }
 
 fn bench_memory(_: &mut Criterion) {

@@ -279,6 +279,15 @@ fn in_key_order<S: serde::Serializer>(
     sorted.serialize(out)
 }
 
+/// One EMA step; the first defined value starts the average.
+fn ema(previous: f64, x: f64, first: bool, beta: f64) -> f64 {
+    if first {
+        x
+    } else {
+        beta * previous + (1.0 - beta) * x
+    }
+}
+
 fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
     match (a, b) {
         (Some(a), Some(b)) => Some(a.max(b)),
@@ -311,29 +320,17 @@ impl Tracker {
         if let Some(z) = s.z {
             // The first defined tick starts the EMA at its value rather than at 0, so that a
             // stream that drifts from the start is not held back by an arbitrary prior.
-            s.smoothed_z = if self.defined == 0 {
-                z
-            } else {
-                beta * s.smoothed_z + (1.0 - beta) * z
-            };
+            s.smoothed_z = ema(s.smoothed_z, z, self.defined == 0, beta);
             self.defined += 1;
         }
         if let Some(rho) = s.ratio {
             // ρ = ∞ (a deterministic reward that moved) reads as the largest gain.
             let rho = rho.min(1e6);
-            s.smoothed_ratio = if self.defined <= 1 {
-                rho
-            } else {
-                beta * s.smoothed_ratio + (1.0 - beta) * rho
-            };
+            s.smoothed_ratio = ema(s.smoothed_ratio, rho, self.defined <= 1, beta);
         }
         if let Some(upper) = s.q_ratio_upper {
-            let upper = upper.min(1e6);
-            s.smoothed_q_ratio_upper = if self.defined <= 1 {
-                upper
-            } else {
-                beta * s.smoothed_q_ratio_upper + (1.0 - beta) * upper
-            };
+            let first = self.defined <= 1;
+            s.smoothed_q_ratio_upper = ema(s.smoothed_q_ratio_upper, upper.min(1e6), first, beta);
         }
         s.gain = (4.0 * s.smoothed_ratio).cbrt().min(1.0);
         let vector = matches!(config.features, Features::Vector(_));
@@ -347,11 +344,7 @@ impl Tracker {
         };
         s.noise_ratio = noise;
         if let Some(k) = noise {
-            s.smoothed_noise_ratio = if self.noise_defined == 0 {
-                k
-            } else {
-                beta * s.smoothed_noise_ratio + (1.0 - beta) * k
-            };
+            s.smoothed_noise_ratio = ema(s.smoothed_noise_ratio, k, self.noise_defined == 0, beta);
             self.noise_defined += 1;
         } else if self.noise_defined == 0 {
             s.smoothed_noise_ratio = 1.0;
