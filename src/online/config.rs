@@ -47,6 +47,20 @@ pub enum Policy {
     Tracking,
 }
 
+/// `tracking`, tabular sessions: where the tracking law's magnitude ρ is read
+/// (docs/tracking.md).
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Magnitude {
+    /// The drift of the action values against the TD target's noise, from each window's
+    /// empirical model solved with `gamma`: η moves both ways in [η0/eta_range, eta_range·η0].
+    #[default]
+    Bellman,
+    /// The rewards' and next states' drift in the windows (the law before the Bellman
+    /// magnitude, and the one vector sessions use): drift never lowers η. No model is solved.
+    Windows,
+}
+
 #[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum HysteresisReference {
@@ -405,6 +419,9 @@ config_fields! {
     drift_beta: f64 = 0.7,
     /// `tracking`: η = κ·(4ρ̃)^{1/3} inside [eta_min, eta_max].
     kappa: f64 = 2.0,
+    /// `tracking`, tabular sessions: `bellman` (the action values' drift, solved per tick) or
+    /// `windows` (the rewards' drift; cheaper, and drift never lowers η).
+    magnitude: Magnitude = Magnitude::Bellman,
     /// `tracking`: the default eta_max is `eta_range`·eta0 (the largest multiplier of η and B).
     #[schema(minimum = 1.0, maximum = 1000.0)]
     eta_range: f64 = 4.0,
@@ -549,8 +566,9 @@ impl SessionConfig {
     fn bound_rules(&self) -> [(&'static str, (f64, &'static str)); 5] {
         let tracking = self.policy == Policy::Tracking;
         let up = self.eta_direction == EtaDirection::Up;
-        let tabular = matches!(self.features, Features::Tabular(_));
-        let (eta_min, eta_max) = if tracking && tabular {
+        let bellman =
+            matches!(self.features, Features::Tabular(_)) && self.magnitude == Magnitude::Bellman;
+        let (eta_min, eta_max) = if tracking && bellman {
             // The Bellman law moves η both ways within [η0/eta_range, eta_range·η0]; the noise
             // response keeps its own floor η0/eta_range_down.
             let down = self.eta_range.max(self.eta_range_down);
@@ -1040,6 +1058,12 @@ mod tests {
         ))
         .unwrap();
         assert_eq!((vector.eta_min, vector.eta_max), (0.05, 0.4));
+        let windows = SessionConfig::resolve(&input(
+            r#"{"preset":"tracking","eta0":0.1,"magnitude":"windows"}"#,
+        ))
+        .unwrap();
+        assert_eq!((windows.eta_min, windows.eta_max), (0.05, 0.4));
+        assert_eq!(tracking.magnitude, Magnitude::Bellman);
         assert_eq!((tracking.nu_min, tracking.nu_max), (5e-3, 5e-3));
         assert_eq!(tracking.lambda_max, 1e-4);
         assert_eq!(tracking.minibatch, 0);

@@ -605,7 +605,9 @@ impl Session {
             w.push(d.visits);
         }
         // The Bellman magnitude is solved only where it is read (its cost is per tick).
-        let q_ratio = if self.config.policy == Policy::Tracking {
+        let q_ratio = if self.config.policy == Policy::Tracking
+            && self.config.magnitude == crate::online::config::Magnitude::Bellman
+        {
             self.windows
                 .model_view(crate::online::bellman::MAX_PAIRS)
                 .and_then(|view| {

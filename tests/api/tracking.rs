@@ -200,6 +200,32 @@ async fn weights_make_the_quantile_gap_follow_the_visited_states() {
     assert_eq!(answer["error"]["field"], "weights");
 }
 
+/// `magnitude = windows` keeps the law read from the rewards' drift: no model is solved
+/// (`q_ratio` null), drift never lowers η, and the derived floor is the noise response's η0/2.
+#[tokio::test]
+async fn the_windows_magnitude_reads_the_rewards_and_never_lowers_eta_for_drift() {
+    let app = spawn_app().await;
+    let stream = drifting_stream(12_000, 3, 5e-4, 4_000);
+    let mut config = tracking_config(0.02);
+    config["magnitude"] = json!("windows");
+    let (created, history) = run(&app, config, &stream).await;
+    assert_eq!(created["config"]["magnitude"], "windows");
+    assert_eq!(f(&created["config"]["eta_min"]), 0.01);
+    let last = history.last().expect("ticks");
+    assert_eq!(last["proxies"]["drift"]["detected"], true, "{last}");
+    assert!(f(&last["eta"]) > 0.02, "{last}");
+    for entry in &history {
+        assert!(entry["proxies"]["drift"]["q_ratio"].is_null(), "{entry}");
+        let eta = f(&entry["eta"]);
+        assert!((0.02..=0.08).contains(&eta), "eta {eta}");
+    }
+    let mut bad = tracking_config(0.02);
+    bad["magnitude"] = json!("rewards");
+    let (status, answer) = app.post_json("/v1/sessions", &json!({"config": bad})).await;
+    assert_eq!(status, 400, "{answer}");
+    assert!(answer.to_string().contains("magnitude"), "{answer}");
+}
+
 /// The same means throughout; from step 6,000 the noise is 4× larger (variance ×16).
 fn noisier_stream() -> Vec<Transition> {
     let mut stream = noisy_stream(8, 2, 16_000, 11, 0.0);
