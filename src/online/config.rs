@@ -61,6 +61,14 @@ pub enum Magnitude {
     Windows,
 }
 
+impl Magnitude {
+    /// What a resolved config stored without the field (a session image or log record of an
+    /// earlier version) means: those sessions ran the windows law, so replay stays exact.
+    fn stored_before_the_field() -> Magnitude {
+        Magnitude::Windows
+    }
+}
+
 #[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum HysteresisReference {
@@ -249,6 +257,11 @@ macro_rules! config_fields {
             pub normalize: Option<Normalize>,
             #[serde(default, skip_serializing_if = "Option::is_none")]
             pub policy: Option<Policy>,
+            /// `tracking`, tabular sessions: `bellman` (the action values' drift, solved per
+            /// tick; the default) or `windows` (the rewards' drift; cheaper, and drift never
+            /// lowers η).
+            #[serde(default, skip_serializing_if = "Option::is_none")]
+            pub magnitude: Option<Magnitude>,
             /// M: transitions sampled (with replacement, seeded) from the recent window; 0 = all
             /// eligible keys. Default 256, and 0 under the `tracking` preset.
             #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -285,6 +298,9 @@ macro_rules! config_fields {
             pub gap_scale: GapScale,
             pub normalize: Normalize,
             pub policy: Policy,
+            /// A session stored before this field existed was created under the windows law.
+            #[serde(default = "Magnitude::stored_before_the_field")]
+            pub magnitude: Magnitude,
             pub minibatch: u64,
             pub eta_min: f64,
             pub eta_max: f64,
@@ -308,6 +324,7 @@ macro_rules! config_fields {
                     gap_scale: input.gap_scale.unwrap_or(if robust { GapScale::Relative } else { GapScale::Absolute }),
                     normalize: input.normalize.unwrap_or(if robust && !tracking { Normalize::Warmup } else { Normalize::None }),
                     policy: input.policy.unwrap_or(if tracking { Policy::Tracking } else { Policy::Paper }),
+                    magnitude: input.magnitude.unwrap_or_default(),
                     minibatch: input.minibatch.unwrap_or(if tracking { 0 } else { 256 }),
                     // Placeholders: `derive_bounds` fills every bound that was not sent.
                     eta_min: 0.0,
@@ -419,9 +436,6 @@ config_fields! {
     drift_beta: f64 = 0.7,
     /// `tracking`: η = κ·(4ρ̃)^{1/3} inside [eta_min, eta_max].
     kappa: f64 = 2.0,
-    /// `tracking`, tabular sessions: `bellman` (the action values' drift, solved per tick) or
-    /// `windows` (the rewards' drift; cheaper, and drift never lowers η).
-    magnitude: Magnitude = Magnitude::Bellman,
     /// `tracking`: the default eta_max is `eta_range`·eta0 (the largest multiplier of η and B).
     #[schema(minimum = 1.0, maximum = 1000.0)]
     eta_range: f64 = 4.0,
@@ -1064,6 +1078,14 @@ mod tests {
         .unwrap();
         assert_eq!((windows.eta_min, windows.eta_max), (0.05, 0.4));
         assert_eq!(tracking.magnitude, Magnitude::Bellman);
+        // A resolved config stored before the field existed ran the windows law.
+        let mut stored = serde_json::to_value(&tracking).unwrap();
+        assert_eq!(stored["magnitude"], "bellman");
+        let back: SessionConfig = serde_json::from_value(stored.clone()).unwrap();
+        assert_eq!(back, tracking);
+        stored.as_object_mut().unwrap().remove("magnitude");
+        let old: SessionConfig = serde_json::from_value(stored).unwrap();
+        assert_eq!(old.magnitude, Magnitude::Windows);
         assert_eq!((tracking.nu_min, tracking.nu_max), (5e-3, 5e-3));
         assert_eq!(tracking.lambda_max, 1e-4);
         assert_eq!(tracking.minibatch, 0);
