@@ -416,10 +416,12 @@ impl Tracker {
     }
 }
 
-/// The parameters the policy asks for: base while both dead bands hold; otherwise, for a
-/// tabular session whose model was solved, η = κ·(4ρ̃_Q)^{1/3} inside its bounds (above or below
-/// base: the TD target's noise is in ρ_Q, so the noise multiplier is not applied again); for
-/// the others η from the tracking gain (never below η0) times the noise multiplier. The budget is scaled by the drift's multiplier, never below
+/// The parameters the policy asks for: base while both dead bands hold. Otherwise, for a
+/// tabular session whose model was solved: under detected drift η = κ·(4ρ̃_Q)^{1/3} inside its
+/// bounds, above or below base (the TD target's noise is in ρ_Q, so the noise multiplier is not
+/// applied again); under noise alone η0 times the noise multiplier, not below the step of the
+/// largest drift the windows cannot rule out. For the others: η from the tracking gain (never
+/// below η0) times the noise multiplier. The budget follows the drift's multiplier, never below
 /// its base.
 pub fn target_params(config: &SessionConfig, signal: &DriftSignal) -> Params {
     let c = config;
