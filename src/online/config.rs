@@ -334,6 +334,15 @@ macro_rules! config_fields {
                     lambda_max: 0.0,
                     $( $name: input.$name.unwrap_or($default), )*
                 };
+                if input.eta_range_down.is_none()
+                    && config.policy == Policy::Tracking
+                    && matches!(config.features, Features::Vector(_))
+                {
+                    // A vector session's keys are coarse cells, whose rewards change with the
+                    // learner's own visits inside them (docs/tracking.md): its noise response
+                    // is off unless the trainer asks for one.
+                    config.eta_range_down = 1.0;
+                }
                 config.derive_bounds(input);
                 config
             }
@@ -440,7 +449,7 @@ config_fields! {
     #[schema(minimum = 1.0, maximum = 1000.0)]
     eta_range: f64 = 4.0,
     /// `tracking`: the default eta_min is eta0/`eta_range_down`, the floor of the noise response
-    /// (1: never below base).
+    /// (1: never below base, the default of vector sessions).
     #[schema(minimum = 1.0, maximum = 1000.0)]
     eta_range_down: f64 = 2.0,
     /// `tracking`: the dead band on the smoothed noise ratio k̃ (reward variance against each
@@ -1065,13 +1074,21 @@ mod tests {
         assert_eq!(fields, ["eta_min", "eta_max", "lambda_max"]);
         let tracking =
             SessionConfig::resolve(&input(r#"{"preset":"tracking","eta0":0.1}"#)).unwrap();
-        // Tabular: the Bellman law's range [η0/4, 4·η0]; vector sessions: the noise floor η0/2.
+        // Tabular: the Bellman law's range [η0/4, 4·η0]; vector sessions: never below base
+        // unless a noise response is asked for.
         assert_eq!((tracking.eta_min, tracking.eta_max), (0.025, 0.4));
+        assert_eq!(tracking.eta_range_down, 2.0);
         let vector = SessionConfig::resolve(&input(
             r#"{"preset":"tracking","eta0":0.1,"features":{"vector":{"dim":2}}}"#,
         ))
         .unwrap();
-        assert_eq!((vector.eta_min, vector.eta_max), (0.05, 0.4));
+        assert_eq!(vector.eta_range_down, 1.0);
+        assert_eq!((vector.eta_min, vector.eta_max), (0.1, 0.4));
+        let noisy = SessionConfig::resolve(&input(
+            r#"{"preset":"tracking","eta0":0.1,"eta_range_down":2,"features":{"vector":{"dim":2}}}"#,
+        ))
+        .unwrap();
+        assert_eq!((noisy.eta_min, noisy.eta_max), (0.05, 0.4));
         let windows = SessionConfig::resolve(&input(
             r#"{"preset":"tracking","eta0":0.1,"magnitude":"windows"}"#,
         ))

@@ -767,6 +767,32 @@ mod tests {
     }
 
     #[test]
+    fn a_vector_session_has_no_noise_response_unless_asked() {
+        let config = |extra: &str| {
+            SessionConfig::resolve(
+                &serde_json::from_str(&format!(
+                    r#"{{"preset":"tracking","eta0":0.001,"features":{{"vector":{{"dim":2}}}}{extra}}}"#
+                ))
+                .unwrap(),
+            )
+            .unwrap()
+        };
+        // A cell whose rewards were deterministic turns noisy, as when the learner first reaches
+        // a goal inside it: the noise ratio reads its largest value either way.
+        let noisy = |c: &SessionConfig| {
+            let mut t = Tracker::default();
+            t.update(&[keyed(1, 0.0), keyed(2, 0.0)], None, c, 0);
+            for _ in 0..3 {
+                t.update(&[keyed(1, 0.5), keyed(2, 0.0)], None, c, 0);
+            }
+            assert_eq!(t.signal.noise_ratio, Some(MAX_NOISE_RATIO));
+            target_params(c, &t.signal).eta
+        };
+        assert_eq!(noisy(&config("")), 0.001);
+        assert!((noisy(&config(r#","eta_range_down":2"#)) - 0.0005).abs() < 1e-15);
+    }
+
+    #[test]
     fn a_vector_session_scales_eta_by_the_drift_against_its_reference() {
         let c = SessionConfig::resolve(
             &serde_json::from_str(
