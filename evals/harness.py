@@ -375,7 +375,7 @@ def pearson(x, y) -> float:
 
 
 PROXIES = ["raw_pl", "raw_curv", "raw_kink", "smoothed_pl", "smoothed_curv", "smoothed_kink",
-           "raw_drift_z", "smoothed_drift_z"]
+           "raw_drift_z", "smoothed_drift_z", "drift_q_ratio"]
 
 
 def true_drift_series(td, hist_ticks) -> dict[str, np.ndarray]:
@@ -521,6 +521,23 @@ def improvement(rel: float, hib: bool) -> float:
     return rel if hib else -rel
 
 
+def recovered_se(st: dict, hs: dict, pol: dict) -> float:
+    """Standard error of the recovered share R = mean(a)/mean(b), a = static_stationary − policy
+    and b = static_stationary − static_hindsight per seed (paired): the ratio estimator's
+    first-order (delta-method) error sd(a − R·b)/(√n·|mean b|). NaN without paired seeds."""
+    if not all("per_seed" in r for r in (st, hs, pol)):
+        return math.nan
+    s, h, p = (np.asarray(r["per_seed"], float) for r in (st, hs, pol))
+    if not (len(s) == len(h) == len(p)):
+        return math.nan
+    ok = np.isfinite(s) & np.isfinite(h) & np.isfinite(p)
+    a, b = (s - p)[ok], (s - h)[ok]
+    if len(a) < 2 or b.mean() == 0:
+        return math.nan
+    r = a.mean() / b.mean()
+    return float((a - r * b).std(ddof=1) / math.sqrt(len(a)) / abs(b.mean()))
+
+
 def targets(tasks: dict, tables: dict, cfg: dict, results: dict) -> dict:
     tc = cfg["targets"]
     out = {}
@@ -556,7 +573,8 @@ def targets(tasks: dict, tables: dict, cfg: dict, results: dict) -> dict:
                 continue
             rec = (st["mean"] - pol["mean"]) / gap
             ok = math.isfinite(rec) and rec >= tc["recover_fraction"]
-            cells[n] = {"recovered": rec, "gap_rel": gap / abs(hs["mean"]), "pass": ok}
+            cells[n] = {"recovered": rec, "recovered_se": recovered_se(st, hs, pol),
+                        "gap_rel": gap / abs(hs["mean"]), "pass": ok}
             # Where the gap lies (regret tasks with a burn-in): the verdict above is the target's
             # own definition; these say how much of the gap a policy at base on the stationary
             # burn-in could not touch, and what it recovered over the moving phase alone.

@@ -76,7 +76,9 @@ def markdown(doc: dict, tasks: dict) -> str:
              f"every comparison is paired by seed")
     t = doc["timings"]
     L.append(f"- wall time {t.get('total_s', 0):.0f} s (tuning {t.get('tuning_s', 0):.0f} s, "
-             f"test {t.get('test_s', 0):.0f} s) on {doc['config'].get('workers', 2)} workers")
+             f"test {t.get('test_s', 0):.0f} s) on {doc['config'].get('workers', 2)} workers"
+             + (f"; {t['reused_runs']} runs were reused from an earlier invocation's runs.jsonl "
+                "(`--resume`), so these times are not the suite's" if t.get("reused_runs") else ""))
     jw = t.get("job_wall_s_per_task") or t.get("cpu_s_per_task") or {}
     jc = t.get("worker_cpu_s_per_task") or {}
     if jw:
@@ -231,7 +233,10 @@ def targets_markdown(doc: dict) -> str:
             if isinstance(v, str):
                 parts.append(f"{n}: {v[:40]}")
             elif "recovered" in v:
-                cell = f"{n}: {fmt(v['recovered'], pct=True)} of a {fmt(abs(v['gap_rel']), pct=True).lstrip('+')} gap"
+                se = v.get("recovered_se", math.nan)
+                se_txt = f" ± {100 * se:.0f}%" if isinstance(se, float) and math.isfinite(se) else ""
+                cell = (f"{n}: {fmt(v['recovered'], pct=True)}{se_txt} of a "
+                        f"{fmt(abs(v['gap_rel']), pct=True).lstrip('+')} gap")
                 if "recovered_moving" in v:
                     cell += (f" ({fmt(v['burn_in_share'], pct=True).lstrip('+')} of it in the burn-in;"
                              f" moving phase alone {fmt(v['recovered_moving'], pct=True)})")

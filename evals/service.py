@@ -203,7 +203,13 @@ def flatten_history(entries: list[dict]) -> dict:
         # The tracking signal (docs/tracking.md), reported under every preset.
         drift = prox.get("drift") or {}
         for key, name in (("raw_drift_z", "z"), ("smoothed_drift_z", "smoothed_z"),
-                          ("drift_detected", "detected")):
+                          ("drift_detected", "detected"), ("drift_q_ratio", "q_ratio"),
+                          ("drift_q_ratio_upper", "q_ratio_upper"),
+                          ("drift_smoothed_ratio", "smoothed_ratio"),
+                          ("drift_smoothed_q_ratio_upper", "smoothed_q_ratio_upper"),
+                          ("drift_z_transition", "z_transition"), ("drift_z_reward", "z_reward"),
+                          ("drift_smoothed_noise_ratio", "smoothed_noise_ratio"),
+                          ("drift_noise_multiplier", "noise_multiplier")):
             v = drift.get(name)
             out.setdefault(key, []).append(math.nan if v is None else float(v))
     return out
