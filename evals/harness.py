@@ -220,11 +220,12 @@ def run_job(key: str) -> tuple[str, dict]:
 
 
 def run_jobs(keys: list[str], pool, log, label: str, transform=None, cache=None, sink=None,
-             fingerprint=None) -> dict[str, dict]:
+             fingerprint=None, counts: dict | None = None) -> dict[str, dict]:
     """Run `keys` (in the pool, or in-process without one). `transform(key, out)` slims each
     result as it arrives; with `cache` ({key: (fingerprint, result)}) a key whose fingerprint
-    matches is not run again; `sink` (a text file) gets one JSON line per finished run, so an
-    interrupted run can be resumed (`--resume`)."""
+    matches is not run again, and `counts["reused"]` (if given) grows by their number; `sink`
+    (a text file) gets one JSON line per finished run, so an interrupted run can be resumed
+    (`--resume`)."""
     results: dict[str, dict] = {}
     todo = []
     for k in keys:
@@ -233,6 +234,8 @@ def run_jobs(keys: list[str], pool, log, label: str, transform=None, cache=None,
             results[k] = hit[1]
         else:
             todo.append(k)
+    if counts is not None:
+        counts["reused"] = counts.get("reused", 0) + len(keys) - len(todo)
     if len(todo) < len(keys):
         log(f"  [{label}] {len(keys) - len(todo)} runs reused from the resume file")
     if not todo:

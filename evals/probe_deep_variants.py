@@ -30,8 +30,9 @@ def _col(hist: dict, name: str) -> np.ndarray:
 
 def _job(x):
     task_name, lr, seed, variant = x
-    harness.worker_init(_STATE["cfg"], False, None, _STATE["url"])
-    task = harness.deep_tasks(_STATE["cfg"], False)[0][task_name]
+    if "tasks" not in _STATE:  # once per worker process
+        _STATE["tasks"] = harness.deep_tasks(_STATE["cfg"], False)[0]
+    task = _STATE["tasks"][task_name]
     # the grid point of this lr (the suite's bases carry the grid's other fields, e.g. nu)
     base = next((dict(g) for g in task.grid if g.get("lr") == lr), {"lr": lr})
     drifting = not task.control
@@ -71,7 +72,8 @@ def main() -> None:
         _STATE.update(url=srv.url, cfg=cfg)
         jobs = [(t, args.lr, s, v) for t in args.tasks for s in args.seeds
                 for v in [None] + list(args.variants)]
-        with mp.get_context("fork").Pool(args.workers) as pool:
+        with mp.get_context("fork").Pool(args.workers, initializer=harness.worker_init,
+                                         initargs=(cfg, False, None, srv.url)) as pool:
             res = {r[0]: r[1:] for r in pool.map(_job, jobs)}
     for t in args.tasks:
         static = {s: res[(t, args.lr, s, None)][0] for s in args.seeds}

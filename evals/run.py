@@ -160,8 +160,9 @@ def main(argv=None) -> int:
         keys = harness.tuning_keys(tasks, tune_seeds)
         keys.sort(key=lambda k: _cost_rank(tasks, k))
         log(f"tuning: {len(keys)} static runs")
-        reused = sum(k in cache and cache[k][0] == fingerprint(k) for k in keys)
-        tune_res = harness.run_jobs(keys, pool, log, "tune", slim_tune, cache, sink, fingerprint)
+        counts: dict = {}
+        tune_res = harness.run_jobs(keys, pool, log, "tune", slim_tune, cache, sink, fingerprint,
+                                    counts)
         timings["tuning_s"] = time.time() - t0
         bases, tuning = {}, {}
         for name, task in tasks.items():
@@ -177,11 +178,11 @@ def main(argv=None) -> int:
         plan, keys = harness.test_plan(tasks, bases, cfg, test_seeds)
         keys.sort(key=lambda k: _cost_rank(tasks, k))
         log(f"test: {len(keys)} runs")
-        reused += sum(k in cache and cache[k][0] == fingerprint(k) for k in keys)
-        results = harness.run_jobs(keys, pool, log, "test", slim_test, cache, sink, fingerprint)
+        results = harness.run_jobs(keys, pool, log, "test", slim_test, cache, sink, fingerprint,
+                                   counts)
         timings["test_s"] = time.time() - t0
         # Runs taken from the resume file make the times above those of this invocation only.
-        timings["reused_runs"] = reused
+        timings["reused_runs"] = counts.get("reused", 0)
     except KeyboardInterrupt:
         if pool is not None:
             pool.terminate()
