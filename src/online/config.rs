@@ -334,14 +334,22 @@ macro_rules! config_fields {
                     lambda_max: 0.0,
                     $( $name: input.$name.unwrap_or($default), )*
                 };
-                if input.eta_range_down.is_none()
-                    && config.policy == Policy::Tracking
+                if config.policy == Policy::Tracking
                     && matches!(config.features, Features::Vector(_))
                 {
                     // A vector session's keys are coarse cells, whose rewards change with the
                     // learner's own visits inside them (docs/tracking.md): its noise response
                     // is off unless the trainer asks for one.
-                    config.eta_range_down = 1.0;
+                    if input.eta_range_down.is_none() {
+                        config.eta_range_down = 1.0;
+                    }
+                    // Nor does detected drift raise its step unless asked: on fifteen tuning
+                    // seeds of the deep tasks the rise gained nothing beyond its standard error
+                    // and moved the stationary controls (round 13 of the policy tuning). The
+                    // signal is still computed and reported.
+                    if input.eta_range.is_none() {
+                        config.eta_range = 1.0;
+                    }
                 }
                 config.derive_bounds(input);
                 config
@@ -445,7 +453,8 @@ config_fields! {
     drift_beta: f64 = 0.7,
     /// `tracking`: η = κ·(4ρ̃)^{1/3} inside [eta_min, eta_max].
     kappa: f64 = 2.0,
-    /// `tracking`: the default eta_max is `eta_range`·eta0 (the largest multiplier of η and B).
+    /// `tracking`: the default eta_max is `eta_range`·eta0 (the largest multiplier of η and B;
+    /// 1, no rise, is the default of vector sessions).
     #[schema(minimum = 1.0, maximum = 1000.0)]
     eta_range: f64 = 4.0,
     /// `tracking`: the default eta_min is eta0/`eta_range_down`, the floor of the noise response
@@ -1082,13 +1091,23 @@ mod tests {
             r#"{"preset":"tracking","eta0":0.1,"features":{"vector":{"dim":2}}}"#,
         ))
         .unwrap();
-        assert_eq!(vector.eta_range_down, 1.0);
-        assert_eq!((vector.eta_min, vector.eta_max), (0.1, 0.4));
+        assert_eq!((vector.eta_range_down, vector.eta_range), (1.0, 1.0));
+        assert_eq!((vector.eta_min, vector.eta_max), (0.1, 0.1));
         let noisy = SessionConfig::resolve(&input(
             r#"{"preset":"tracking","eta0":0.1,"eta_range_down":2,"features":{"vector":{"dim":2}}}"#,
         ))
         .unwrap();
-        assert_eq!((noisy.eta_min, noisy.eta_max), (0.05, 0.4));
+        assert_eq!((noisy.eta_min, noisy.eta_max), (0.05, 0.1));
+        let rising = SessionConfig::resolve(&input(
+            r#"{"preset":"tracking","eta0":0.1,"eta_range":4,"features":{"vector":{"dim":2}}}"#,
+        ))
+        .unwrap();
+        assert_eq!((rising.eta_min, rising.eta_max), (0.1, 0.4));
+        // The paper's policy keeps its own defaults for vector sessions.
+        let paper =
+            SessionConfig::resolve(&input(r#"{"eta0":0.1,"features":{"vector":{"dim":2}}}"#))
+                .unwrap();
+        assert_eq!((paper.eta_range, paper.eta_range_down), (4.0, 2.0));
         let windows = SessionConfig::resolve(&input(
             r#"{"preset":"tracking","eta0":0.1,"magnitude":"windows"}"#,
         ))

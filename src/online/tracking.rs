@@ -796,7 +796,7 @@ mod tests {
     fn a_vector_session_scales_eta_by_the_drift_against_its_reference() {
         let c = SessionConfig::resolve(
             &serde_json::from_str(
-                r#"{"preset":"tracking","eta0":0.001,"features":{"vector":{"dim":2}}}"#,
+                r#"{"preset":"tracking","eta0":0.001,"eta_range":4,"features":{"vector":{"dim":2}}}"#,
             )
             .unwrap(),
         )
@@ -813,6 +813,15 @@ mod tests {
         assert!((target_params(&c, &signal(0.08)).eta - 0.002).abs() < 1e-15);
         assert_eq!(target_params(&c, &signal(1e3)).eta, 0.004);
         assert_eq!(target_params(&c, &signal(0.001)).eta, 0.001);
+        // Without `eta_range` a vector session's detected drift leaves the step at base.
+        let default = SessionConfig::resolve(
+            &serde_json::from_str(
+                r#"{"preset":"tracking","eta0":0.001,"features":{"vector":{"dim":2}}}"#,
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        assert_eq!(target_params(&default, &signal(1e3)), base_params(&default));
         // The reference is taken at the first defined tick at or after hold_steps.
         let held = SessionConfig::resolve(
             &serde_json::from_str(

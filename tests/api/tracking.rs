@@ -316,8 +316,10 @@ async fn an_autocorrelated_stationary_vector_stream_stays_at_base_with_blocks() 
         let app = &app;
         let phi = &phi;
         async move {
+            // `eta_range` 4 lets detected drift raise η (vector sessions hold base without
+            // it), so that the version shows what the statistic detected.
             let config = json!({"preset": "tracking", "w1": 2000, "w2": 6000, "h": 500,
-                                "eta0": 0.01, "block_steps": block_steps,
+                                "eta0": 0.01, "eta_range": 4, "block_steps": block_steps,
                                 "features": {"vector": {"dim": 1}}});
             let created = app.create(json!({ "config": config })).await;
             let id = created["id"].as_str().expect("id").to_owned();
