@@ -7,7 +7,9 @@ rewards, explicit steps) and a Q snapshot once per scheduler period, and applies
 η scales the learning rate (it replaces ``model.lr_schedule``, so SB3's own per-train-step
 update keeps the scheduled value) and ν scales ``model.tau`` (soft target updates every step
 here, so ν means what it says). The pole's half-length is 0.5 m for the first 40 % of the run,
-then grows to 1.5 m by 70 %.
+then grows to 1.5 m by 70 %. Under the ``tracking`` preset a vector session holds its base lr
+and reports the drift signal (docs/tracking.md, round 13); ``--eta-range 4`` lets detected
+drift raise the lr up to 4×.
 
     python examples/python/sb3_dqn.py --short        # 3k steps, ~10-20 s
     python examples/python/sb3_dqn.py                # 50k steps, a few minutes
@@ -86,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--url", help="an htsched server (default: start one with ServerProcess)")
     p.add_argument("--steps", type=int, help="environment steps (default 50k, --short 3k)")
     p.add_argument("--preset", default="tracking", help="the session preset (default tracking)")
+    p.add_argument("--eta-range", type=float,
+                   help="tracking: let detected drift raise the lr up to this multiple")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -104,9 +108,10 @@ def main(argv: list[str] | None = None) -> int:
         client = stack.enter_context(htsched.Client(url, timeout=10.0, retries=1))
         # eta0/nu0 default to the model's learning rate and tau; features to the raw
         # observation keyed by a 12-bit SimHash
-        ht = HTSchedCallback(client, config={"preset": args.preset, "w1": w1, "w2": 2 * w1,
-                                             "h": h, "min_samples": 8},
-                             labels={"example": "sb3_dqn"}, verbose=1)
+        config = {"preset": args.preset, "w1": w1, "w2": 2 * w1, "h": h, "min_samples": 8}
+        if args.eta_range is not None:
+            config["eta_range"] = args.eta_range
+        ht = HTSchedCallback(client, config=config, labels={"example": "sb3_dqn"}, verbose=1)
         progress = Progress(ht, pole, every=1_000 if args.short else 2_500)
         model.learn(n_steps, callback=CallbackList([ht, progress]))
         total = ht.session.detail()["transitions_total"] if ht.session is not None else 0

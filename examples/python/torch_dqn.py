@@ -6,8 +6,10 @@ The drift: the pole's half-length is gymnasium's 0.5 m for the first 40 % of the
 linearly to 1.5 m by 70 % and stays there (a policy learned at 0.5 m and frozen balances a 1.5 m
 pole badly: it has to relearn). The service sees raw observations only (``state`` = the
 observation, ``phi_next`` = the next observation; SPEC §1.2: never the network's hidden layer)
-and answers with the ``tracking`` preset: Adam's base lr at rest, up to 4× while drift is
-detected. ν stays at its base under that preset; with ``--preset robust`` or ``paper`` it moves.
+and answers with the ``tracking`` preset. For a vector session that holds Adam's base lr, and
+reports the drift signal beside it (docs/tracking.md, round 13). ``--eta-range 4`` lets
+detected drift raise the lr up to 4×. ν stays at its base under that preset; with ``--preset
+robust`` or ``paper`` it moves.
 
     python examples/python/torch_dqn.py --short        # 3k steps, ~10-20 s on one core
     python examples/python/torch_dqn.py                # 40k steps, a few minutes
@@ -74,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--url", help="an htsched server (default: start one with ServerProcess)")
     p.add_argument("--steps", type=int, help="environment steps (default 40k, --short 3k)")
     p.add_argument("--preset", default="tracking", help="the session preset (default tracking)")
+    p.add_argument("--eta-range", type=float,
+                   help="tracking: let detected drift raise the lr up to this multiple")
     p.add_argument("--static", action="store_true", help="no service: the base lr throughout")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
@@ -100,11 +104,12 @@ def main(argv: list[str] | None = None) -> int:
         if not args.static:
             url = args.url or stack.enter_context(ServerProcess()).url
             client = stack.enter_context(htsched.Client(url))
-            session = client.create_session(
-                config={"preset": args.preset, "eta0": LR0, "nu0": NU0, "w1": w1, "w2": 2 * w1,
-                        "h": h, "min_samples": 8,
-                        "features": {"vector": {"dim": obs_dim, "keying": {"simhash": 8}}}},
-                labels={"example": "torch_dqn"})
+            config = {"preset": args.preset, "eta0": LR0, "nu0": NU0, "w1": w1, "w2": 2 * w1,
+                      "h": h, "min_samples": 8,
+                      "features": {"vector": {"dim": obs_dim, "keying": {"simhash": 8}}}}
+            if args.eta_range is not None:
+                config["eta_range"] = args.eta_range
+            session = client.create_session(config=config, labels={"example": "torch_dqn"})
             print(f"session {session.id} on {url}: preset {args.preset}, lr in "
                   f"[{session.config['eta_min']:g}, {session.config['eta_max']:g}], h {h}",
                   flush=True)
