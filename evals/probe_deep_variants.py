@@ -28,19 +28,28 @@ def _col(hist: dict, name: str) -> np.ndarray:
     return np.array([np.nan if v is None else float(v) for v in hist.get(name, [])], float)
 
 
+def run_variant(cfg: dict, task, lr: float, seed: int, variant: str | None,
+                url: str | None) -> dict:
+    """One run of a deep `task` at base lr `lr`: the static learner when `variant` is None,
+    else `tracking` with the session fields of `variant` (JSON) over the preset."""
+    # the grid point of this lr (the suite's bases carry the grid's other fields, e.g. nu)
+    base = next((dict(g) for g in task.grid if g.get("lr") == lr), {"lr": lr})
+    drifting = not task.control
+    if variant is None:
+        return task.run(None, base, seed, drifting)
+    mc = service.method_config(cfg, task.cfg, "tracking", base)
+    mc["session_config"].update(json.loads(variant))
+    return task.run(mc, base, seed, drifting, url)
+
+
 def _job(x):
     task_name, lr, seed, variant = x
     if "tasks" not in _STATE:  # once per worker process
         _STATE["tasks"] = harness.deep_tasks(_STATE["cfg"], False)[0]
     task = _STATE["tasks"][task_name]
-    # the grid point of this lr (the suite's bases carry the grid's other fields, e.g. nu)
-    base = next((dict(g) for g in task.grid if g.get("lr") == lr), {"lr": lr})
-    drifting = not task.control
+    out = run_variant(_STATE["cfg"], task, lr, seed, variant, _STATE["url"])
     if variant is None:
-        return x, task.run(None, base, seed, drifting)["metric"], {}
-    mc = service.method_config(_STATE["cfg"], task.cfg, "tracking", base)
-    mc["session_config"].update(json.loads(variant))
-    out = task.run(mc, base, seed, drifting, _STATE["url"])
+        return x, out["metric"], {}
     h = out["history"] or {}
     eta = _col(h, "eta")
     info = {

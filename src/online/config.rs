@@ -340,16 +340,12 @@ macro_rules! config_fields {
                     // A vector session's keys are coarse cells, whose rewards change with the
                     // learner's own visits inside them (docs/tracking.md): its noise response
                     // is off unless the trainer asks for one.
-                    if input.eta_range_down.is_none() {
-                        config.eta_range_down = 1.0;
-                    }
+                    config.eta_range_down = input.eta_range_down.unwrap_or(1.0);
                     // Nor does detected drift raise its step unless asked: on fifteen tuning
                     // seeds of the deep tasks the rise gained nothing beyond its standard error
                     // and moved the stationary controls (round 13 of the policy tuning). The
                     // signal is still computed and reported.
-                    if input.eta_range.is_none() {
-                        config.eta_range = 1.0;
-                    }
+                    config.eta_range = input.eta_range.unwrap_or(1.0);
                 }
                 config.derive_bounds(input);
                 config

@@ -769,13 +769,9 @@ mod tests {
     #[test]
     fn a_vector_session_has_no_noise_response_unless_asked() {
         let config = |extra: &str| {
-            SessionConfig::resolve(
-                &serde_json::from_str(&format!(
-                    r#"{{"preset":"tracking","eta0":0.001,"features":{{"vector":{{"dim":2}}}}{extra}}}"#
-                ))
-                .unwrap(),
-            )
-            .unwrap()
+            tracking(&format!(
+                r#"{{"preset":"tracking","eta0":0.001,"features":{{"vector":{{"dim":2}}}}{extra}}}"#
+            ))
         };
         // A cell whose rewards were deterministic turns noisy, as when the learner first reaches
         // a goal inside it: the noise ratio reads its largest value either way.
@@ -794,13 +790,9 @@ mod tests {
 
     #[test]
     fn a_vector_session_scales_eta_by_the_drift_against_its_reference() {
-        let c = SessionConfig::resolve(
-            &serde_json::from_str(
-                r#"{"preset":"tracking","eta0":0.001,"eta_range":4,"features":{"vector":{"dim":2}}}"#,
-            )
-            .unwrap(),
-        )
-        .unwrap();
+        let c = tracking(
+            r#"{"preset":"tracking","eta0":0.001,"eta_range":4,"features":{"vector":{"dim":2}}}"#,
+        );
         let signal = |ratio: f64| DriftSignal {
             detected: true,
             smoothed_ratio: ratio,
@@ -814,13 +806,8 @@ mod tests {
         assert_eq!(target_params(&c, &signal(1e3)).eta, 0.004);
         assert_eq!(target_params(&c, &signal(0.001)).eta, 0.001);
         // Without `eta_range` a vector session's detected drift leaves the step at base.
-        let default = SessionConfig::resolve(
-            &serde_json::from_str(
-                r#"{"preset":"tracking","eta0":0.001,"features":{"vector":{"dim":2}}}"#,
-            )
-            .unwrap(),
-        )
-        .unwrap();
+        let default =
+            tracking(r#"{"preset":"tracking","eta0":0.001,"features":{"vector":{"dim":2}}}"#);
         assert_eq!(target_params(&default, &signal(1e3)), base_params(&default));
         // The reference is taken at the first defined tick at or after hold_steps.
         let held = SessionConfig::resolve(

@@ -13,7 +13,8 @@ import sys
 
 import numpy as np
 
-from evals import harness, service
+from evals import harness
+from evals.probe_deep_variants import run_variant
 from htsched.server import ServerProcess
 
 task_name, lr, seed, variant = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
@@ -22,10 +23,7 @@ assert seed not in cfg["seeds"]["test"] and seed not in cfg["full_deep"]["test"]
 with ServerProcess() as srv:
     harness.worker_init(cfg, False, None, srv.url)
     task = harness.deep_tasks(cfg, False)[0][task_name]
-    base = next((dict(g) for g in task.grid if g.get("lr") == lr), {"lr": lr})
-    mc = service.method_config(cfg, task.cfg, "tracking", base)
-    mc["session_config"].update(json.loads(variant))
-    out = task.run(mc, base, seed, not task.control, srv.url)
+    out = run_variant(cfg, task, lr, seed, variant, srv.url)
 
 h = out["history"]
 print("metric", out["metric"])
